@@ -1,0 +1,1 @@
+"""Outputs: MAVLink to the autopilot and Zenoh to the fleet, fed from typed estimates."""

@@ -1,0 +1,1 @@
+"""Device drivers: bytes in, typed and timestamped samples out. They know nothing of the model."""

@@ -1,0 +1,1 @@
+"""Hardware-in-the-loop simulators that speak the daemon's real interfaces."""
