@@ -1,0 +1,261 @@
+"""The daemon's configuration: one TOML file, every key declared here with its default and its check.
+
+A wrong key or value is one :class:`ConfigError` naming the key (``section.key``) and what it accepts,
+raised at start, never a traceback later. ``skynav config show`` prints the effective configuration;
+``skynav config check FILE`` validates a file. The ``[model]`` section takes any field of
+:class:`~skynav.core.params.NavParams` and is validated by it.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from collections.abc import Callable
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+from .core.errors import ParameterError
+from .core.params import NavParams
+
+DEFAULT_PATH = Path("/etc/skynav/skynav.toml")
+
+
+class ConfigError(ValueError):
+    """A configuration error; the message names the file, the key and the accepted values."""
+
+
+Check = Callable[[Any], str | None]  # returns None when fine, else what is accepted
+
+
+def _choice(*options: str) -> Check:
+    def check(v: Any) -> str | None:
+        return None if v in options else " | ".join(repr(o) for o in options)
+    return check
+
+
+def _num(lo: float = -math.inf, hi: float = math.inf, integer: bool = False) -> Check:
+    def check(v: Any) -> str | None:
+        kind = "an integer" if integer else "a number"
+        ok_type = isinstance(v, int) if integer else isinstance(v, (int, float))
+        if isinstance(v, bool) or not ok_type or not (lo <= v <= hi) or (
+            isinstance(v, float) and not math.isfinite(v)
+        ):
+            return f"{kind} in [{lo}, {hi}]"
+        return None
+    return check
+
+
+def _str(v: Any) -> str | None:
+    return None if isinstance(v, str) else "a string"
+
+
+def _opt_str(v: Any) -> str | None:
+    return None if isinstance(v, str) else "a string (\"\" for none)"
+
+
+def _bool(v: Any) -> str | None:
+    return None if isinstance(v, bool) else "true | false"
+
+
+def _str_list(v: Any) -> str | None:
+    ok = isinstance(v, list) and all(isinstance(x, str) for x in v)
+    return None if ok else "a list of strings"
+
+
+def _units(v: Any) -> str | None:
+    accepted = ("a list of tables {unit = int, azimuth_deg = number, elevation_deg = number, "
+                "rotation_deg = number (optional)}")
+    if not isinstance(v, list):
+        return accepted
+    for u in v:
+        if not isinstance(u, dict) or set(u) - {"unit", "azimuth_deg", "elevation_deg",
+                                                  "rotation_deg", "weight"}:
+            return accepted
+        if _num(0, 15, integer=True)(u.get("unit")) or _num(-360, 360)(u.get("azimuth_deg")) \
+                or _num(-90, 90)(u.get("elevation_deg")):
+            return accepted
+    return None
+
+
+@dataclass(frozen=True)
+class Key:
+    default: Any
+    check: Check
+    doc: str
+
+
+# section -> key -> Key. The README's configuration reference is generated from this table.
+SCHEMA: dict[str, dict[str, Key]] = {
+    "vehicle": {
+        "name": Key("rover1", _str, "vehicle id used in Zenoh keys (skynav/<name>/...)"),
+        "state_dir": Key("/var/lib/skynav", _str, "writable directory for the map and numba cache"),
+    },
+    "site": {
+        "latitude_deg": Key(float("nan"), lambda v: None if isinstance(v, (int, float)) and (
+            math.isnan(v) or -90 <= v <= 90) else "a latitude in [-90, 90] (nan: from GNSS)",
+            "fallback latitude when no GNSS fix is available"),
+        "longitude_deg": Key(float("nan"), lambda v: None if isinstance(v, (int, float)) and (
+            math.isnan(v) or -180 <= v <= 360) else "a longitude in [-180, 360] (nan: from GNSS)",
+            "fallback longitude when no GNSS fix is available"),
+    },
+    "skylight": {
+        "source": Key("serial", _choice("serial", "simulated", "none"), "where readings come from"),
+        "port": Key("/dev/skylight", _str, "serial device (see systemd/99-skylight.rules)"),
+        "baud": Key(115200, _num(1200, 4_000_000, integer=True), "serial baud rate"),
+        "stall_timeout_s": Key(1.0, _num(0.05, 60), "no valid sentence for this long = stalled"),
+        "max_age_s": Key(0.5, _num(0.01, 10), "an older polarization sample is not used"),
+        "min_dop": Key(0.05, _num(0, 1), "units with a lower degree of polarization are ignored"),
+        "min_sun_altitude_deg": Key(0.0, _num(-10, 45), "below this the sun is treated as set"),
+        "max_sun_altitude_deg": Key(85.0, _num(45, 90), "above this the heading is singular"),
+        "units": Key([{"unit": 0, "azimuth_deg": 0.0, "elevation_deg": 90.0}], _units,
+                     "mounting of each unit in the body frame (FRD); elevation 90 = zenith"),
+    },
+    "camera": {
+        "source": Key("depthai", _choice("depthai", "opencv", "recorded", "simulated", "none"),
+                      "camera driver"),
+        "device": Key("", _opt_str, "OpenCV device index/path, or recording folder/video"),
+        "width": Key(640, _num(16, 4096, integer=True), "capture width (px)"),
+        "height": Key(400, _num(16, 4096, integer=True), "capture height (px)"),
+        "fps": Key(10.0, _num(0.5, 120), "frame rate the core steps at (Hz)"),
+    },
+    "attitude": {
+        "source": Key("autopilot", _choice("autopilot", "imu", "simulated", "none"),
+                      "roll/pitch/yaw-rate source for tilt compensation and propagation"),
+        "i2c_bus": Key(1, _num(0, 32, integer=True), "I2C bus number for source = imu"),
+        "i2c_address": Key(0x68, _num(0x08, 0x77, integer=True), "IMU I2C address"),
+    },
+    "mavlink": {
+        "enabled": Key(True, _bool, "talk to an autopilot"),
+        "url": Key("udpout:127.0.0.1:14550", _str,
+                   "udpin:HOST:PORT | udpout:HOST:PORT | serial:DEVICE:BAUD"),
+        "profile": Key("px4", _choice("px4", "ardupilot"), "ODOMETRY frame conventions"),
+        "message": Key("odometry", _choice("odometry", "vision_position_estimate"),
+                       "which message carries the heading"),
+        "system_id": Key(1, _num(1, 255, integer=True), "the autopilot's system id"),
+        "signing_key": Key("", _opt_str, "file with the MAVLink 2 signing key (\"\": unsigned)"),
+        "allow_unsigned": Key(True, _bool, "accept unsigned messages when signing"),
+        "link_timeout_s": Key(3.0, _num(0.5, 60), "no autopilot heartbeat for this long = lost"),
+    },
+    "zenoh": {
+        "enabled": Key(True, _bool, "publish over Zenoh"),
+        "mode": Key("peer", _choice("peer", "client"), "peer, or client to a router"),
+        "connect": Key([], _str_list, "endpoints to connect to, e.g. tcp/192.0.2.1:7447"),
+        "listen": Key([], _str_list, "endpoints to listen on"),
+        "multicast_scouting": Key(True, _bool, "discover peers by multicast"),
+    },
+    "publisher": {
+        "rate_hz": Key(50.0, _num(1, 400), "fixed output rate (Hz)"),
+        "max_propagation_s": Key(2.0, _num(0, 60),
+                                 "how long the gyro may carry the heading without a sky fix"),
+    },
+    "map": {
+        "path": Key("map.sqlite", _str, "map file (relative to state_dir)"),
+    },
+    "simulation": {
+        "seed": Key(1, _num(0, 2**31 - 1, integer=True), "seed of the simulated rover"),
+        "speed_factor": Key(1.0, _num(0.1, 100), "simulated time per wall-clock second"),
+    },
+}
+
+
+@dataclass(frozen=True)
+class Config:
+    """The effective configuration: ``sections[section][key]`` plus the validated model parameters."""
+
+    sections: dict[str, dict[str, Any]]
+    model: NavParams
+    source: str
+
+    def __getitem__(self, section: str) -> dict[str, Any]:
+        return self.sections[section]
+
+
+def defaults() -> dict[str, dict[str, Any]]:
+    return {s: {k: key.default for k, key in keys.items()} for s, keys in SCHEMA.items()}
+
+
+def from_dict(data: dict[str, Any], source: str = "<dict>") -> Config:
+    """Validate ``data`` (parsed TOML) against the schema; raise ConfigError on the first problem."""
+    sections = defaults()
+    model_fields = {f.name for f in fields(NavParams)}
+    for section, values in data.items():
+        if section == "model":
+            if not isinstance(values, dict):
+                raise ConfigError(f"{source}: [model] must be a table")
+            continue
+        if section not in SCHEMA:
+            raise ConfigError(f"{source}: unknown section [{section}]; known: "
+                              + ", ".join(sorted([*SCHEMA, "model"])))
+        if not isinstance(values, dict):
+            raise ConfigError(f"{source}: [{section}] must be a table")
+        for key, value in values.items():
+            spec = SCHEMA[section].get(key)
+            if spec is None:
+                raise ConfigError(f"{source}: unknown key {section}.{key}; known: "
+                                  + ", ".join(SCHEMA[section]))
+            problem = spec.check(value)
+            if problem is not None:
+                raise ConfigError(f"{source}: {section}.{key} = {value!r} is invalid; "
+                                  f"accepted: {problem}")
+            sections[section][key] = value
+    model_values = data.get("model", {})
+    for key in model_values:
+        if key not in model_fields:
+            raise ConfigError(f"{source}: unknown key model.{key}; known: "
+                              + ", ".join(sorted(model_fields)))
+    try:
+        model = NavParams(**model_values)
+    except ParameterError as e:
+        raise ConfigError(f"{source}: model.{e.name} = {e.value!r} is invalid; "
+                          f"accepted: {e.accepted}") from None
+    return Config(sections=sections, model=model, source=source)
+
+
+def load(path: str | Path) -> Config:
+    """Read and validate a TOML file."""
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: no such configuration file") from None
+    except PermissionError:
+        raise ConfigError(f"{p}: permission denied") from None
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{p}: not UTF-8 text ({e.reason})") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{p}: not valid TOML: {e}") from None
+    return from_dict(data, source=str(p))
+
+
+def to_toml(cfg: Config) -> str:
+    """The effective configuration as TOML text, every key with its documentation as a comment."""
+    out: list[str] = []
+    for section, keys in SCHEMA.items():
+        out.append(f"[{section}]")
+        for key, spec in keys.items():
+            out.append(f"# {spec.doc}")
+            out.append(f"{key} = {_toml_value(cfg.sections[section][key])}")
+        out.append("")
+    out.append("[model]")
+    for f in fields(NavParams):
+        out.append(f"{f.name} = {_toml_value(getattr(cfg.model, f.name))}")
+    return "\n".join(out) + "\n"
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return "nan" if math.isnan(v) else repr(v)
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, list):
+        if all(isinstance(x, dict) for x in v) and v:
+            return "[\n" + ",\n".join("  { " + ", ".join(f"{k} = {_toml_value(x)}"
+                                                         for k, x in d.items()) + " }"
+                                      for d in v) + ",\n]"
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(type(v))
