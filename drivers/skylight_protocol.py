@@ -1,26 +1,29 @@
-"""The skylight sensor's serial sentence format: encoder, incremental parser, raw-channel decoding.
+"""The skylight sensor's serial sentence format: encoder, incremental parser, raw decoding.
 
-This module is the single definition of the format (docs/serial-protocol.md describes it for people).
-It follows NMEA 0183 conventions: printable-ASCII sentences starting with ``$``, comma-separated fields,
-``*`` and a two-digit hexadecimal XOR checksum of every character between ``$`` and ``*``, then CR LF::
+This module is the single definition of the format (docs/serial-protocol.md describes it for
+people). It follows NMEA 0183 conventions: printable-ASCII sentences starting with ``$``,
+comma-separated fields, ``*`` and a two-digit hexadecimal XOR checksum of every character between
+``$`` and ``*``, then CR LF::
 
-    $PSKYA,<t_ms>,<unit>,<aop_deg>,<dop>,<status>*hh     angle of polarization computed by the sensor
-    $PSKYR,<t_ms>,<unit>,<i0>,<i45>,<i90>,<i135>*hh      raw intensities of a four-analyser unit
+    $PSKYA,<t_ms>,<unit>,<aop_deg>,<dop>,<status>*hh   angle of polarization computed by the unit
+    $PSKYR,<t_ms>,<unit>,<i0>,<i45>,<i90>,<i135>*hh    raw intensities of a four-analyser unit
 
-Field ranges (inclusive) are the module constants below. Numbers are plain decimals: an optional ``-``,
-digits, an optional ``.`` with digits (no exponent, no ``+``, no spaces, no ``nan``/``inf``). Integer
-fields take digits only. ``aop_deg`` is in degrees in the unit's own analyser frame; ``t_ms`` is the
-sensor's own millisecond clock, an unsigned 32-bit counter that wraps at 2**32.
+Field ranges (inclusive) are the module constants below. Numbers are plain decimals: an optional
+``-``, digits, an optional ``.`` with digits (no exponent, no ``+``, no spaces, no ``nan``/``inf``).
+Integer fields take digits only. ``aop_deg`` is in degrees in the unit's own analyser frame;
+``t_ms`` is the sensor's own millisecond clock, an unsigned 32-bit counter that wraps at 2**32.
 
-The parser never raises from :meth:`SentenceParser.feed` and never turns a corrupt line into a sentence;
-each rejected line is counted once, by kind, in :attr:`SentenceParser.stats`.
+The parser never raises from :meth:`SentenceParser.feed` and never turns a corrupt line into a
+sentence; each rejected line is counted once, by kind, in :attr:`SentenceParser.stats`.
 """
 
 from __future__ import annotations
 
 import math
 from collections import Counter
-from dataclasses import dataclass
+from functools import reduce
+from operator import xor
+from typing import NamedTuple
 
 __all__ = [
     "AOP_DEG_RANGE",
@@ -52,7 +55,7 @@ STATUS_RANGE = (0, 255)
 
 MAX_SENTENCE_BYTES = 96
 """Longest accepted sentence, from ``$`` to the last checksum digit (CR LF not counted). The longest
-sentence the encoder writes is 66 bytes; NMEA's own limit is 82 including CR LF."""
+sentence the encoder writes is 63 bytes; NMEA's own limit is 82 including CR LF."""
 
 AOP_DECIMALS = 3
 DOP_DECIMALS = 4
@@ -68,7 +71,7 @@ REJECTION_KINDS = (
     "unknown_sentence",
     "bad_field",
 )
-"""Every rejected input is counted once under exactly one of these kinds (see :class:`ParserStats`)."""
+"""Every rejected input is counted once, under exactly one of these kinds (:class:`ParserStats`)."""
 
 BAD_FIELD_DETAILS = ("bad_field_count", "bad_field_type", "bad_field_range")
 """Breakdown of ``bad_field``: wrong number of fields, not a number, out of range (NaN/inf are not
@@ -85,7 +88,8 @@ _NUMBER_CHARS = b"0123456789.-,"
 # both validates and converts, and rejects what int(x, 16) would wrongly accept (" f", "+f").
 _HEX_PAIRS: dict[bytes, int] = {}
 for _v in range(256):
-    _hi, _lo = f"{_v:02X}"
+    _hex = f"{_v:02X}"
+    _hi, _lo = _hex[0], _hex[1]
     for _a in {_hi, _hi.lower()}:
         for _b in {_lo, _lo.lower()}:
             _HEX_PAIRS[(_a + _b).encode()] = _v
@@ -93,27 +97,15 @@ for _v in range(256):
 
 def checksum(body: bytes) -> int:
     """XOR of all bytes of ``body`` (the characters between ``$`` and ``*``), 0..255."""
-    # Fold the bytes as one big integer: log2(len) big-int operations instead of a per-byte loop.
-    n = len(body)
-    if n == 0:
-        return 0
-    width = 1
-    while width < n:
-        width *= 2
-    x = int.from_bytes(body, "little")
-    while width > 1:
-        width //= 2
-        shift = 8 * width
-        x = (x ^ (x >> shift)) & ((1 << shift) - 1)
-    return x
+    return reduce(xor, body, 0)
 
 
-@dataclass(frozen=True, slots=True)
-class AopSentence:
+class AopSentence(NamedTuple):
     """A ``$PSKYA`` sentence: the unit computed the angle of polarization itself.
 
-    ``t_ms``: sensor clock (ms, uint32, wraps); ``unit``: 0..15; ``aop_deg``: angle of polarization in
-    the unit's analyser frame (degrees, -90..90); ``dop``: degree of polarization (0..1.5);
+    ``t_ms``: sensor clock (ms, uint32, wraps); ``unit``: 0..15; ``aop_deg``: angle of
+    polarization in the unit's analyser frame (degrees, -90..90); ``dop``: degree of polarization
+    (0..1.5);
     ``status``: 0 = good, any other value is a sensor-reported fault (0..255).
     """
 
@@ -124,8 +116,7 @@ class AopSentence:
     status: int
 
 
-@dataclass(frozen=True, slots=True)
-class RawSentence:
+class RawSentence(NamedTuple):
     """A ``$PSKYR`` sentence: the four analyser intensities (counts, 0..65535) of a raw unit."""
 
     t_ms: int
@@ -142,7 +133,7 @@ ParsedSentence = AopSentence | RawSentence
 class ParserStats(Counter):
     """Counts of accepted sentences and of rejections by kind (a :class:`collections.Counter`).
 
-    Keys: ``accepted``, the :data:`REJECTION_KINDS` and the :data:`BAD_FIELD_DETAILS`; all start at 0.
+    Keys: ``accepted``, the :data:`REJECTION_KINDS` and the :data:`BAD_FIELD_DETAILS`, all from 0.
     ``noise`` counts runs of bytes outside any sentence (a run ends at CR, LF or ``$``).
     """
 
@@ -194,69 +185,59 @@ class SentenceParser:
         return out
 
     def _feed(self, data: bytes, out: list[ParsedSentence]) -> None:
-        stats = self.stats
         if self._state == _IN_SENTENCE:
             data = self._pending + data
             self._pending = b""
-        pos = 0
-        n = len(data)
-        while pos < n:
-            state = self._state
-            if state == _IN_SENTENCE:
-                # data[pos] is '$'. The candidate ends at the first LF or '$' after it.
-                lf = data.find(b"\n", pos + 1)
-                dollar = data.find(b"$", pos + 1, lf if lf >= 0 else n)
-                end = dollar if dollar >= 0 else lf
-                if end < 0:
-                    rest = data[pos:]
-                    # +1: a trailing CR may still be followed by its LF in the next chunk.
-                    if len(rest) > MAX_SENTENCE_BYTES + 1:
-                        stats["overlong"] += 1
-                        self._state = _DISCARDING
-                    else:
-                        self._pending = rest
-                    return
-                line = data[pos:end]
-                if line[-1:] == b"\r" and end == lf:
-                    line = line[:-1]
-                sentence = self._validate(line)
+        # One C-level split per chunk; each line then normally holds exactly one sentence.
+        lines = data.split(b"\n")
+        tail = lines.pop()  # after the last LF: not terminated yet
+        validate = self._validate
+        for line in lines:
+            if line[:1] == b"$" and line.find(b"$", 1) < 0:  # the usual case: one whole sentence
+                sentence = validate(line[:-1] if line[-1:] == b"\r" else line)
                 if sentence is not None:
                     out.append(sentence)
-                if end == dollar:
-                    pos = dollar  # stays _IN_SENTENCE
-                else:
-                    pos = lf + 1
-                    self._state = _OUTSIDE
-            elif state == _OUTSIDE:
-                dollar = data.find(b"$", pos)
-                stop = dollar if dollar >= 0 else n
-                if stop > pos:
-                    self._count_noise(data[pos:stop], ends_at_chunk_end=dollar < 0)
-                if dollar < 0:
-                    return
-                self._in_noise = False
-                pos = dollar
-                self._state = _IN_SENTENCE
-            else:  # _DISCARDING the rest of an overlong candidate
-                lf = data.find(b"\n", pos)
-                dollar = data.find(b"$", pos, lf if lf >= 0 else n)
-                if dollar >= 0:
-                    pos = dollar
-                    self._state = _IN_SENTENCE
-                elif lf >= 0:
-                    pos = lf + 1
-                    self._state = _OUTSIDE
-                else:
-                    return
+            else:
+                self._segments(line, out, terminated=True)
+            self._state = _OUTSIDE
+            self._in_noise = False
+        if tail:
+            self._segments(tail, out, terminated=False)
 
-    def _count_noise(self, segment: bytes, ends_at_chunk_end: bool) -> None:
-        """Count the runs of non-CR/LF bytes in ``segment`` (bytes seen outside any sentence)."""
-        runs = segment.replace(b"\r", b"\n").split(b"\n")
-        count = sum(1 for r in runs if r)
-        if self._in_noise and runs[0]:
-            count -= 1  # this run started in the previous chunk and is already counted
-        self.stats["noise"] += count
-        self._in_noise = ends_at_chunk_end and bool(runs[-1])
+    def _segments(self, text: bytes, out: list[ParsedSentence], terminated: bool) -> None:
+        """Handle a stretch without LF: bytes before the first '$', then one candidate per '$'.
+        ``terminated``: an LF follows ``text``; else ``text`` ends the chunk (the last candidate is
+        kept for the next chunk)."""
+        parts = text.split(b"$")
+        head = parts[0]
+        # The rest of an overlong candidate is dropped silently: it was counted as overlong.
+        if head and self._state != _DISCARDING:
+            runs = head.split(b"\r")
+            count = sum(1 for r in runs if r)
+            if self._in_noise and runs[0]:
+                count -= 1  # this run started in the previous chunk and is already counted
+            self.stats["noise"] += count
+            self._in_noise = not terminated and len(parts) == 1 and bool(runs[-1])
+        last = len(parts) - 1
+        for k in range(1, last + 1):
+            candidate = b"$" + parts[k]
+            if k == last:
+                if not terminated:
+                    # +1: a trailing CR may still be followed by its LF in the next chunk.
+                    if len(candidate) > MAX_SENTENCE_BYTES + 1:
+                        self.stats["overlong"] += 1
+                        self._state = _DISCARDING
+                    else:
+                        self._pending = candidate
+                        self._state = _IN_SENTENCE
+                    return
+                if candidate[-1:] == b"\r":
+                    candidate = candidate[:-1]
+            sentence = self._validate(candidate)
+            if sentence is not None:
+                out.append(sentence)
+        if last:
+            self._in_noise = False  # a '$' ended any noise run
 
     def _validate(self, line: bytes) -> ParsedSentence | None:
         """Check one candidate (``$`` .. checksum, no CR LF); count and drop it if it is bad."""
@@ -313,12 +294,15 @@ class SentenceParser:
             stats["accepted"] += 1
             return AopSentence(t_ms, unit, aop, dop, status)
         lo, hi = RAW_COUNTS_RANGE
-        if not (lo <= raw[0] <= hi and lo <= raw[1] <= hi and lo <= raw[2] <= hi and lo <= raw[3] <= hi):
+        if not (
+            lo <= raw[0] <= hi and lo <= raw[1] <= hi and lo <= raw[2] <= hi and lo <= raw[3] <= hi
+        ):
             return self._bad_field("bad_field_range")
         stats["accepted"] += 1
         return RawSentence(t_ms, unit, *raw)
 
-    def _bad_field(self, detail: str) -> None:
+    def _bad_field(self, detail: str) -> ParsedSentence | None:
+        """Count a bad-field rejection with its detail; returns None (no sentence)."""
         self.stats["bad_field"] += 1
         self.stats[detail] += 1
         return None
@@ -388,7 +372,7 @@ def encode_pskyr(t_ms: int, unit: int, i0: float, i45: float, i90: float, i135: 
 
 
 def raw_to_aop_dop(i0: float, i45: float, i90: float, i135: float) -> tuple[float, float]:
-    """Angle (radians, (-pi/2, pi/2], analyser frame) and degree of polarization from four intensities.
+    """Angle (radians, (-pi/2, pi/2], analyser frame) and degree of polarization of 4 intensities.
 
     Stokes parameters of an ideal four-analyser unit: S0 = (I0 + I45 + I90 + I135) / 2,
     S1 = I0 - I90, S2 = I45 - I135; AoP = atan2(S2, S1) / 2, DoP = sqrt(S1^2 + S2^2) / S0.

@@ -60,13 +60,14 @@ class NavParams:
     gc_global_inhibition: float = 0.0002
     view_cell_energy: float = 0.1  # (3.3)
     # --- topological map (5) ---
-    mu_v: float = 1.0
-    mu_g: float = 1.0
-    mu_h: float = 1.0
+    mu_v: float = 1.0  # weights of the matching degree (5.3)
+    mu_g: float = 0.5
+    mu_h: float = 0.5
     mu_psi: float = 1.0
-    s_max: float = 0.5
-    min_node_spacing_m: float = 0.0  # create a node only after moving this far (0: every frame)
-    relax_iterations: int = 5
+    s_max: float = 1.0  # a node matches when S < s_max
+    gc_match_scale_cells: float = 7.0  # grid-cell packet distance that counts as 1 in (5.3)
+    hd_match_scale_cells: float = 8.0  # head-direction packet distance that counts as 1
+    relax_iterations: int = 20
     relax_alpha: float = 0.5
     # --- heading validity ---
     max_heading_sigma_deg: float = 10.0  # a heading sample with a larger sigma is not fused
@@ -84,9 +85,11 @@ class NavParams:
         _check_int("baseline_shift_px", self.baseline_shift_px, 0, self.template_width - 1)
         for name in ("vt_threshold", "k_v", "v_max", "k_z", "vz_max", "hd_height_cell_m",
                      "gc_cell_size_m", "heading_injection_energy", "view_cell_energy",
-                     "mu_v", "mu_g", "mu_h", "mu_psi", "s_max", "min_node_spacing_m"):
+                     "mu_v", "mu_g", "mu_h", "mu_psi", "s_max", "gc_match_scale_cells",
+                     "hd_match_scale_cells"):
             _check_range(name, getattr(self, name), 0.0, math.inf)
-        for name in ("hd_height_cell_m", "gc_cell_size_m", "vt_threshold", "s_max"):
+        for name in ("hd_height_cell_m", "gc_cell_size_m", "vt_threshold", "s_max",
+                     "gc_match_scale_cells", "hd_match_scale_cells"):
             if getattr(self, name) <= 0.0:
                 raise ParameterError(name, getattr(self, name), "a number > 0")
         for name in ("hd_n_heading", "hd_n_height", "gc_n"):

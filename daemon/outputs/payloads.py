@@ -7,16 +7,17 @@ a ``schema`` member ``"skynav.<kind>/<version>"``, the ``vehicle`` id and the ti
 Why JSON rather than CBOR: the standard library reads and writes it (CBOR needs a third-party
 package on the rover and on every fleet tool), any fleet operator can read it with ``jq`` or a few
 lines of any language, and Python's float repr round-trips IEEE doubles exactly. The cost is size:
-a heading sample is about 150 bytes instead of about 90 in CBOR, i.e. 7.5 kB/s at 50 Hz, which is
-negligible on any link that carries Zenoh. The map is sent as columns of arrays (one array per field),
-not one object per node, which keeps the key overhead out of the per-node cost.
+a heading sample with full-precision doubles is about 180 bytes instead of about 110 in CBOR, i.e.
+9 kB/s at 50 Hz, which is negligible on any link that carries Zenoh. The map is sent as columns of
+arrays (one array per field), not one object per node, which keeps the key overhead out of the
+per-node cost (about 190 bytes per node-and-edge pair at full precision).
 
 Missing values: JSON has no NaN or infinity, so a non-finite float is sent as ``null``. Decoders map
 ``null`` back to +inf for variances (an unknown variance is unbounded) and to NaN elsewhere.
 
 Versioning: within one version, new optional members may be added; decoders ignore members they do
-not know. Removing or re-defining a member bumps the version. Decoders accept exactly the versions they
-were written for and raise :class:`SchemaError` otherwise.
+not know. Removing or re-defining a member bumps the version. Decoders accept exactly the versions
+they were written for and raise :class:`SchemaError` otherwise.
 
 Frames and units follow ``skynav.estimates``: local NED metres from the map origin, heading radians
 clockwise from true north in [0, 2*pi), variances in rad^2 and m^2, speed m/s, yaw rate rad/s.
@@ -295,8 +296,9 @@ def decode_heading(data: bytes | bytearray | memoryview | str) -> HeadingMessage
 
 
 def encode_pose(vehicle: str, est: NavEstimate) -> bytes:
-    """``skynav.pose/1``: local NED position (m) and its variance (m^2, per axis), heading (rad) and
-    its variance (rad^2), both validity flags, ground speed (m/s), yaw rate (rad/s), reset counter."""
+    """``skynav.pose/1``: local NED position (m) and its variance (m^2, as
+    ``NavEstimate.position_var_m2``), heading (rad) and its variance (rad^2), both validity flags,
+    ground speed (m/s), yaw rate (rad/s) and the reset counter."""
     obj = _header(POSE_SCHEMA, vehicle, est.t_mono, est.unix_time_s)
     obj["x"] = _wire_float(est.x_m)
     obj["y"] = _wire_float(est.y_m)
@@ -411,8 +413,8 @@ def encode_status(
     mode: str,
     unix_time_s: float = math.nan,
 ) -> bytes:
-    """``skynav.status/1``: degraded flags by name, named event counters (non-negative integers, e.g.
-    dropped sentences) and the human-readable mode line."""
+    """``skynav.status/1``: degraded flags by name, named integer event counters (e.g. dropped
+    sentences) and the human-readable mode line."""
     obj = _header(STATUS_SCHEMA, vehicle, t_mono, unix_time_s)
     obj["degraded"] = degraded_names(Degraded(degraded))
     clean: dict[str, int] = {}
@@ -511,9 +513,7 @@ def _columns(obj: Mapping[str, Any], table: str, names: Sequence[str]) -> list[l
     return cols
 
 
-def _column_values(
-    col: list[Any], key: str, convert: Callable[[Any, str], Any]
-) -> list[Any]:
+def _column_values(col: list[Any], key: str, convert: Callable[[Any, str], Any]) -> list[Any]:
     return [convert(v, key) for v in col]
 
 

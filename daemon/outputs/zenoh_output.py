@@ -4,7 +4,7 @@ answers map queries and holds a liveliness token while the daemon runs.
 Key space (``<v>`` is the vehicle id):
 
 * ``skynav/<v>/heading``, ``skynav/<v>/pose``: the fixed-rate estimate (congestion control DROP:
-  a stale sample is worthless, the next one is 20 ms away; ``express`` so that they are not batched).
+  a stale sample is worthless, the next one is 20 ms away; ``express``: sent without batching).
 * ``skynav/<v>/nodes``: a node created or moved (congestion control BLOCK: losing one would leave
   the fleet's copy of the map wrong until the next full map query).
 * ``skynav/<v>/status``: degraded flags, counters, mode line (DROP: republished at 1 Hz anyway).
@@ -24,11 +24,11 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Callable, Sequence
+import weakref
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import zenoh
-
 from skynav.estimates import Degraded, MapEdge, MapNode, NavEstimate
 from skynav.outputs import payloads
 from skynav.outputs.payloads import NodeEvent
@@ -38,6 +38,7 @@ log = logging.getLogger(__name__)
 MapProvider = Callable[[], tuple[Sequence[MapNode], Sequence[MapEdge]]]
 
 _MODES = ("peer", "client")
+_IP_PROTOCOLS = frozenset({"tcp", "udp", "tls", "quic", "ws"})
 # Grace on top of Zenoh's own connect/listen timeouts before the open is declared hung.
 _OPEN_GRACE_S = 2.0
 
@@ -54,9 +55,7 @@ class MapSnapshot:
     update swaps one reference under a lock, and the tuples it holds are never mutated.
     """
 
-    def __init__(
-        self, nodes: Sequence[MapNode] = (), edges: Sequence[MapEdge] = ()
-    ) -> None:
+    def __init__(self, nodes: Sequence[MapNode] = (), edges: Sequence[MapEdge] = ()) -> None:
         self._lock = threading.Lock()
         self._value: tuple[tuple[MapNode, ...], tuple[MapEdge, ...]] = (tuple(nodes), tuple(edges))
 
@@ -96,6 +95,27 @@ class AsyncioBridge:
             self.dropped += 1
 
 
+def _check_endpoint(endpoint: object, role: str) -> str:
+    """Reject endpoints Zenoh would accept but never reach (an IP endpoint without a usable port),
+    so that ``open()`` fails instead of retrying forever in the background."""
+    if not isinstance(endpoint, str) or "/" not in endpoint:
+        raise ZenohOutputError(
+            f"{role} endpoint {endpoint!r} is invalid; expected <protocol>/<address>, "
+            "e.g. tcp/192.168.1.10:7447"
+        )
+    protocol, _, address = endpoint.partition("/")
+    if protocol in _IP_PROTOCOLS:
+        address = address.split("#", 1)[0].split("?", 1)[0]
+        host, sep, port = address.rpartition(":")
+        lowest = 0 if role == "listen" else 1  # port 0 = any free port, for a listener only
+        if not (sep and host and port.isdigit() and lowest <= int(port) <= 65535):
+            raise ZenohOutputError(
+                f"{role} endpoint {endpoint!r} is invalid; expected {protocol}/<host>:<port> "
+                f"with a port in [{lowest}, 65535]"
+            )
+    return endpoint
+
+
 def _build_config(
     mode: str,
     connect: Sequence[str],
@@ -113,11 +133,11 @@ def _build_config(
             # An empty list keeps Zenoh's default (a peer listens on tcp/[::]:0, an OS-chosen
             # port) so that scouted peers can still reach us.
             config.insert_json5("listen/endpoints", json.dumps(list(listen)))
-        timeout_ms = json.dumps(max(1, int(timeout_s * 1000)))
-        config.insert_json5("connect/timeout_ms", timeout_ms)
+        config.insert_json5("connect/timeout_ms", json.dumps(max(1, int(timeout_s * 1000))))
         config.insert_json5("connect/exit_on_failure", json.dumps(require_connect))
-        config.insert_json5("listen/timeout_ms", timeout_ms)
-        # A listener we were told to open and cannot (port in use) is a configuration error.
+        # A listener we were told to open and cannot (port in use) is a configuration error, so
+        # fail at once. listen/timeout_ms stays at its default: a positive value makes Zenoh
+        # retry until the deadline and then report only "deadline has elapsed".
         config.insert_json5("listen/exit_on_failure", "true")
     except zenoh.ZError as exc:
         raise ZenohOutputError(f"invalid Zenoh configuration: {_short(exc)}") from exc
@@ -171,6 +191,30 @@ def _open_bounded(config: zenoh.Config, timeout_s: float) -> zenoh.Session:
     return box["session"]
 
 
+# Safety net for a forgotten close(): Zenoh runs each Python callback (the map queryable, the
+# subscribers) in its own non-daemon Python thread that lives until the entity is undeclared, so an
+# output left open makes the interpreter wait forever at exit. `atexit` is too late (it runs after
+# non-daemon threads are joined); `threading._register_atexit` runs before that join (it is how
+# concurrent.futures stops its workers). Private, hence guarded: without it we rely on close().
+_open_outputs: weakref.WeakSet[ZenohOutput] = weakref.WeakSet()
+_exit_hook_registered = False
+
+
+def _close_open_outputs() -> None:
+    for output in list(_open_outputs):
+        output.close()
+
+
+def _close_at_exit(output: ZenohOutput) -> None:
+    global _exit_hook_registered
+    _open_outputs.add(output)
+    if not _exit_hook_registered:
+        register = getattr(threading, "_register_atexit", None)
+        if register is not None:
+            register(_close_open_outputs)
+        _exit_hook_registered = True
+
+
 class ZenohOutput:
     """Publishes skynav's estimates for one vehicle over Zenoh.
 
@@ -190,7 +234,7 @@ class ZenohOutput:
         thread-safe and return data nobody mutates afterwards (e.g. a :class:`MapSnapshot`).
         None: the map queryable replies with an error.
     open_timeout_s
-        Bound on ``open()``: Zenoh's connect/listen timeout, plus a short grace for the hard bound.
+        Bound on ``open()`` (s): Zenoh's connect timeout, plus a 2 s grace for the hard bound.
     require_connect
         Fail ``open()`` if no ``connect`` endpoint is reachable. Default (None): True in client
         mode (a client without its router is useless), False in peer mode (peers come and go;
@@ -248,6 +292,15 @@ class ZenohOutput:
     def is_open(self) -> bool:
         return self._session is not None
 
+    def has_subscribers(self, leaf: str) -> bool:
+        """Whether a subscriber currently matches ``skynav/<v>/<leaf>`` (e.g. to skip encoding)."""
+        publisher = self._publishers.get(leaf)
+        if publisher is None:
+            return False
+        # The binding returns a MatchingStatus object (always truthy), not the bool it documents.
+        status = publisher.matching_status
+        return bool(getattr(status, "matching", status))
+
     def key(self, leaf: str) -> str:
         """The full key of ``leaf`` for this vehicle, e.g. ``skynav/rover1/heading``."""
         return f"{self.prefix}/{leaf}"
@@ -261,6 +314,10 @@ class ZenohOutput:
         """
         if self._session is not None:
             raise ZenohOutputError("the Zenoh output is already open")
+        for endpoint in self.connect:
+            _check_endpoint(endpoint, "connect")
+        for endpoint in self.listen:
+            _check_endpoint(endpoint, "listen")
         config = _build_config(
             self.mode,
             self.connect,
@@ -271,6 +328,7 @@ class ZenohOutput:
         )
         session = _open_bounded(config, self.open_timeout_s + _OPEN_GRACE_S)
         self._session = session
+        _close_at_exit(self)
         try:
             fixed_rate = {
                 "congestion_control": zenoh.CongestionControl.DROP,
@@ -313,6 +371,7 @@ class ZenohOutput:
         session, self._session = self._session, None
         if session is None:
             return
+        _open_outputs.discard(self)
         entities: list[Any] = [self._token, *self._declared, *self._publishers.values()]
         self._token = None
         self._declared = []
@@ -369,7 +428,7 @@ class ZenohOutput:
         self,
         t_mono: float,
         degraded: Degraded,
-        counters: dict[str, int],
+        counters: Mapping[str, int],
         mode: str | None = None,
         unix_time_s: float = math.nan,
     ) -> None:
@@ -434,5 +493,7 @@ class ZenohOutput:
         try:
             self._declared.append(self._session.declare_subscriber(self.key(leaf), bridge))
         except zenoh.ZError as exc:
-            raise ZenohOutputError(f"cannot subscribe to {self.key(leaf)!r}: {_short(exc)}") from exc
+            raise ZenohOutputError(
+                f"cannot subscribe to {self.key(leaf)!r}: {_short(exc)}"
+            ) from exc
         return bridge

@@ -1,0 +1,188 @@
+"""A simulated rover: a route with loops through the textured world under a Rayleigh sky.
+
+Everything is seeded and reproducible. Each step gives the ground truth (pose, speed, UTC time), the
+camera image rendered for the true pose, and the raw four-channel readings of every polarization unit
+computed from the real sun position for the simulated time and place, with a noise model (per-channel
+gain, dark offset and Gaussian noise, cloud episodes that lower the degree of polarization).
+
+Frames: x north, y east (metres); heading clockwise from true north (radians); body FRD.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from skynav.core.angles import body_to_nav
+from skynav.core.skylight import rayleigh_channels, ring_mount, zenith_mount
+from skynav.core.sun import sun_position, sun_vector_ned
+
+from .world import Camera, Lighting, World, render
+
+
+@dataclass(frozen=True)
+class SkyNoise:
+    """Sensor noise matched in magnitude to the public four-analyser recordings: counts of a few
+    thousand, photodiode gains within about +-10 %, dark offsets of a few hundred counts, and a
+    per-sample noise of about 0.5 % of the signal."""
+
+    intensity_counts: float = 4000.0
+    gain_spread: float = 0.10
+    offset_counts: float = 300.0
+    noise_fraction: float = 0.005
+    dop_max: float = 0.7
+
+
+@dataclass(frozen=True)
+class CloudEpisode:
+    """Between ``t0_s`` and ``t1_s`` the sky's DoP is multiplied by ``dop_factor`` (canopy, cloud)."""
+
+    t0_s: float
+    t1_s: float
+    dop_factor: float = 0.05
+
+
+@dataclass
+class SimConfig:
+    seed: int = 1
+    laps: int = 2
+    side_m: float = 30.0  # square route, side length
+    speed_mps: float = 1.5
+    rate_hz: float = 10.0
+    start_unix_s: float = 1_652_349_600.0  # 2022-05-12 10:00 UTC
+    latitude_deg: float = 39.258648
+    longitude_deg: float = 8.440184
+    tilt_amplitude_deg: float = 4.0  # terrain roll/pitch amplitude
+    camera: Camera = field(default_factory=lambda: Camera(width=64, height=32))
+    noise: SkyNoise = field(default_factory=SkyNoise)
+    clouds: tuple[CloudEpisode, ...] = ()
+    lighting_per_lap: tuple[Lighting, ...] = (Lighting(),)
+    # the sensor: a zenith unit plus a ring of units at 45 deg elevation (body azimuths, degrees)
+    ring_azimuths_deg: tuple[float, ...] = (0.0, 90.0, 180.0, 270.0)
+    ring_elevation_deg: float = 45.0
+    zenith_unit: bool = True
+
+
+@dataclass(frozen=True)
+class SimStep:
+    t_s: float
+    unix_time_s: float
+    x_m: float
+    y_m: float
+    heading_rad: float
+    roll_rad: float
+    pitch_rad: float
+    yaw_rate_rps: float
+    speed_mps: float
+    image: np.ndarray
+    channels: np.ndarray  # (K, 4): I0, I45, I90, I135 counts per unit
+    sun_azimuth_rad: float
+    sun_altitude_rad: float
+
+
+class RoverSim:
+    """Drives the route; ``steps()`` yields one :class:`SimStep` per camera frame."""
+
+    def __init__(self, cfg: SimConfig) -> None:
+        self.cfg = cfg
+        half = cfg.side_m / 2.0
+        lane = 3.0
+        clear = [(-half - lane, -half - lane, half + lane, -half + lane),
+                 (-half - lane, half - lane, half + lane, half + lane),
+                 (-half - lane, -half - lane, -half + lane, half + lane),
+                 (half - lane, -half - lane, half + lane, half + lane)]
+        self.world = World.random_city(cfg.seed, extent_m=half + 25.0, n_blocks=40,
+                                       keep_clear=clear)
+        rng = np.random.default_rng(cfg.seed + 1000)
+        mounts = []
+        if cfg.zenith_unit:
+            mounts.append(zenith_mount(0.0))
+        for az in cfg.ring_azimuths_deg:
+            mounts.append(ring_mount(math.radians(az), math.radians(cfg.ring_elevation_deg)))
+        self.mount_d = np.array([m[0] for m in mounts])
+        self.mount_r1 = np.array([m[1] for m in mounts])
+        self.mount_r2 = np.array([m[2] for m in mounts])
+        k = len(mounts)
+        self.gains = 1.0 + cfg.noise.gain_spread * rng.uniform(-1.0, 1.0, (k, 4))
+        self.offsets = cfg.noise.offset_counts * rng.uniform(0.5, 1.5, (k, 4))
+        self._rng = np.random.default_rng(cfg.seed + 2000)
+        self._waypoints = np.array([[-half, -half], [-half, half], [half, half], [half, -half]])
+
+    @property
+    def n_units(self) -> int:
+        return int(self.mount_d.shape[0])
+
+    def _pose_at(self, s: float) -> tuple[float, float, float]:
+        """Position and heading at arc length s along the closed square route (corners cut by an
+        arc of radius 2 m so the heading changes smoothly)."""
+        side = self.cfg.side_m
+        perimeter = 4 * side
+        s = s % perimeter
+        i = int(s // side)
+        u = s - i * side
+        a, b = self._waypoints[i], self._waypoints[(i + 1) % 4]
+        psi = math.atan2(b[1] - a[1], b[0] - a[0])
+        p = a + (b - a) * (u / side)
+        r = 2.0
+        if u > side - r:  # blend towards the next side's heading
+            nxt = self._waypoints[(i + 2) % 4]
+            psi2 = math.atan2(nxt[1] - b[1], nxt[0] - b[0])
+            w = (u - (side - r)) / (2 * r)
+            dpsi = math.remainder(psi2 - psi, 2 * math.pi)
+            psi = psi + w * dpsi
+        elif u < r:
+            prv = self._waypoints[(i - 1) % 4]
+            psi0 = math.atan2(a[1] - prv[1], a[0] - prv[0])
+            w = 0.5 + u / (2 * r)
+            dpsi = math.remainder(psi - psi0, 2 * math.pi)
+            psi = psi0 + w * dpsi
+        return float(p[0]), float(p[1]), psi % (2 * math.pi)
+
+    def n_steps(self) -> int:
+        c = self.cfg
+        return int(c.laps * 4 * c.side_m / c.speed_mps * c.rate_hz)
+
+    def steps(self) -> Iterator[SimStep]:
+        c = self.cfg
+        dt = 1.0 / c.rate_hz
+        lap_len = 4 * c.side_m
+        prev_psi: float | None = None
+        for n in range(self.n_steps()):
+            t = n * dt
+            s = c.speed_mps * t
+            x, y, psi = self._pose_at(s)
+            roll = math.radians(c.tilt_amplitude_deg) * math.sin(0.31 * s)
+            pitch = math.radians(c.tilt_amplitude_deg) * math.sin(0.23 * s + 1.0)
+            yaw_rate = 0.0 if prev_psi is None else math.remainder(psi - prev_psi, 2 * math.pi) / dt
+            prev_psi = psi
+            lap = int(s // lap_len)
+            lighting = c.lighting_per_lap[min(lap, len(c.lighting_per_lap) - 1)]
+            image = render(self.world, c.camera, x, y, psi, lighting)
+            unix = c.start_unix_s + t
+            az, alt = sun_position(unix, c.latitude_deg, c.longitude_deg)
+            channels = self._sky_channels(unix, az, alt, roll, pitch, psi, t)
+            yield SimStep(t, unix, x, y, psi, roll, pitch, yaw_rate, c.speed_mps, image, channels,
+                          az, alt)
+
+    def _sky_channels(self, unix: float, az: float, alt: float, roll: float, pitch: float,
+                      psi: float, t: float) -> np.ndarray:
+        nz = self.cfg.noise
+        dop_max = nz.dop_max
+        for ep in self.cfg.clouds:
+            if ep.t0_s <= t < ep.t1_s:
+                dop_max *= ep.dop_factor
+        sun_n = sun_vector_ned(az, alt)
+        c_bn = body_to_nav(roll, pitch, psi)
+        out = np.empty((self.n_units, 4))
+        for k in range(self.n_units):
+            ideal = rayleigh_channels(sun_n, c_bn, self.mount_d[k], self.mount_r1[k],
+                                      self.mount_r2[k], nz.intensity_counts, dop_max)
+            if alt < 0.0:  # sun set: only the dark offsets and noise remain
+                ideal = np.zeros(4)
+            noisy = ideal * self.gains[k] + self.offsets[k]
+            noisy += self._rng.normal(0.0, nz.noise_fraction * nz.intensity_counts, 4)
+            out[k] = np.maximum(noisy, 0.0)
+        return out

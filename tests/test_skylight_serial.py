@@ -1,0 +1,263 @@
+"""The serial driver on real pseudo-terminals.
+
+The driver opens the pty's slave through a symlink, as it would open a udev-named USB serial device;
+the test plays the sensor on the master side. Unplugging closes the master and removes the
+symlink; replugging makes a new pty and re-points the symlink."""
+
+from __future__ import annotations
+
+import asyncio
+import errno
+import logging
+import math
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+import serial
+from skynav.drivers.samples import PolarizationSample
+from skynav.drivers.skylight_protocol import encode_pskya, encode_pskyr
+from skynav.drivers.skylight_serial import (
+    STATUS_DARK,
+    STATUS_SATURATED,
+    SkylightSerialDriver,
+    open_error_message,
+)
+
+LOGGER = "skynav.drivers.skylight_serial"
+
+
+class FakeSensor:
+    """A pty pair; ``plug`` points ``link`` at a fresh slave, ``unplug`` removes both."""
+
+    def __init__(self, link: Path) -> None:
+        self.link = link
+        self.master: int | None = None
+
+    def plug(self) -> None:
+        master, slave = os.openpty()
+        path = os.ttyname(slave)
+        os.close(slave)  # the driver opens it by name, like a device node
+        self.master = master
+        tmp = self.link.with_suffix(".new")
+        os.symlink(path, tmp)
+        os.replace(tmp, self.link)
+
+    def unplug(self) -> None:
+        assert self.master is not None
+        os.close(self.master)
+        self.master = None
+        self.link.unlink()
+
+    def write(self, data: bytes) -> None:
+        assert self.master is not None
+        os.write(self.master, data)
+
+
+async def wait_for(condition: Callable[[], bool], timeout: float = 3.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            raise AssertionError("condition not reached in time")
+        await asyncio.sleep(0.01)
+
+
+def make_driver(link: Path, samples: list, **kw) -> SkylightSerialDriver:
+    kw.setdefault("stall_timeout_s", 0.5)
+    kw.setdefault("backoff_initial_s", 0.05)
+    kw.setdefault("backoff_max_s", 0.2)
+    return SkylightSerialDriver(str(link), on_sample=samples.append, **kw)
+
+
+def warnings_of(caplog: pytest.LogCaptureFixture) -> list[str]:
+    return [r.getMessage() for r in caplog.records if r.name == LOGGER and r.levelno >= 30]
+
+
+def test_samples_and_counters_over_a_pty(tmp_path: Path) -> None:
+    async def scenario() -> None:
+        sensor = FakeSensor(tmp_path / "skylight")
+        sensor.plug()
+        samples: list[PolarizationSample] = []
+        states: list[str] = []
+        driver = make_driver(
+            tmp_path / "skylight",
+            samples,
+            units={0: {"saturation_counts": 10500}, 1: {"mount_yaw_deg": 90.0}},
+            on_state=states.append,
+        )
+        task = asyncio.create_task(driver.run())
+        await wait_for(lambda: driver.stats["opens"] == 1)
+        t0 = time.monotonic()
+        stream = (
+            b"\x00\xffline noise\r\n"
+            + encode_pskya(1000, 1, -30.0, 0.5, 0)
+            + encode_pskya(1000, 1, -90.0, 0.25, 3)
+            + encode_pskyr(1020, 0, 100, 300, 500, 300)[:-6]  # checksum torn off
+            + encode_pskyr(1020, 0, 400, 350, 100, 150)
+            + encode_pskyr(1040, 0, 11000, 5, 0, 7)
+            + encode_pskya(1040, 5, 10.0, 0.5, 0)  # unit 5 is not configured
+            + b"$PSKYA,1060,1,10.0,0.5,0*00\r\n"
+        )
+        for k in range(0, len(stream), 7):  # in small pieces, as a UART would
+            sensor.write(stream[k : k + 7])
+        await wait_for(lambda: len(samples) == 4)
+        t1 = time.monotonic()
+        a, b, c, d = samples
+        assert (a.unit, a.t_sensor_ms, a.status, a.raw) == (1, 1000, 0, None)
+        assert a.aop_rad == pytest.approx(-math.pi / 6) and a.dop == 0.5
+        assert b.aop_rad == pytest.approx(math.pi / 2) and b.status == 3  # -90 deg == +90 deg
+        # Raw: computed here from the Stokes definitions, independently of the driver.
+        s0, s1, s2 = (400 + 350 + 100 + 150) / 2, 400 - 100, 350 - 150
+        assert c.raw == (400.0, 350.0, 100.0, 150.0) and c.status == 0
+        assert c.aop_rad == pytest.approx(0.5 * math.atan2(s2, s1))
+        assert c.dop == pytest.approx(math.hypot(s1, s2) / s0)
+        assert d.status == STATUS_SATURATED | STATUS_DARK
+        for s in samples:
+            assert t0 - 0.05 <= s.t_mono <= t1
+        assert driver.state == "ok" and states == ["ok"]
+        p = driver.parser.stats
+        assert (p["accepted"], p["noise"], p["bad_checksum"], p["non_ascii"]) == (5, 1, 1, 0)
+        assert p["missing_checksum"] == 1  # the torn line ran into the next '$'
+        assert p.rejected == 3
+        assert driver.stats["unknown_unit"] == 1
+        status = driver.status()
+        assert status["state"] == "ok" and status["parser"]["accepted"] == 5
+        driver.stop()
+        await asyncio.wait_for(task, 2.0)
+        sensor.unplug()
+
+    asyncio.run(scenario())
+
+
+def test_unplug_replug_and_stall(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    caplog.set_level(logging.DEBUG, logger=LOGGER)
+
+    async def scenario() -> None:
+        link = tmp_path / "skylight"
+        sensor = FakeSensor(link)
+        sensor.plug()
+        samples: list[PolarizationSample] = []
+        driver = make_driver(link, samples)
+        task = asyncio.create_task(driver.run())
+        await wait_for(lambda: driver.stats["opens"] == 1)
+        sensor.write(encode_pskya(10, 2, 5.0, 0.4, 0))
+        await wait_for(lambda: len(samples) == 1)
+
+        # Unplug: the device disappears, its node too.
+        sensor.unplug()
+        await wait_for(lambda: driver.state == "disconnected")
+        await wait_for(lambda: driver.stats["open_failures"] >= 3)  # it keeps trying
+        lost = warnings_of(caplog)
+        assert len(lost) == 1 and "lost" in lost[0]  # one line for the whole episode
+        assert all("Traceback" not in r.getMessage() for r in caplog.records)
+
+        # Replug: a new pty behind the same name; samples resume.
+        sensor.plug()
+        await wait_for(lambda: driver.stats["opens"] == 2)
+        sensor.write(encode_pskya(20, 2, 6.0, 0.4, 0))
+        await wait_for(lambda: len(samples) == 2)
+        assert driver.state == "ok" and samples[-1].aop_rad == pytest.approx(math.radians(6.0))
+        assert driver.stats["disconnects"] == 1
+
+        # Stall: the port stays, the sentences stop (or turn to garbage).
+        sensor.write(b"garbage without a sentence\r\n")
+        await wait_for(lambda: driver.state == "stalled", timeout=2.0)
+        await wait_for(lambda: driver.stats["opens"] >= 3)  # reopened
+        assert driver.stats["stalls"] >= 1
+        # The sensor comes back to life on the reopened port.
+        for k in range(100):
+            if len(samples) > 2:
+                break
+            sensor.write(encode_pskya(30 + k, 2, 7.0, 0.4, 0))
+            await asyncio.sleep(0.02)
+        assert driver.state == "ok" and len(samples) > 2
+        driver.stop()
+        await asyncio.wait_for(task, 2.0)
+        sensor.unplug()
+
+    asyncio.run(scenario())
+
+
+def test_missing_port_logs_once_then_connects(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    caplog.set_level(logging.DEBUG, logger=LOGGER)
+
+    async def scenario() -> None:
+        link = tmp_path / "skylight"
+        samples: list[PolarizationSample] = []
+        driver = make_driver(link, samples)
+        sleeps: list[float] = []
+        real_sleep = asyncio.sleep
+
+        async def recording_sleep(delay: float) -> None:
+            sleeps.append(delay)
+            await real_sleep(min(delay, 0.05))
+
+        task = asyncio.create_task(driver.run())
+        try:
+            asyncio.sleep = recording_sleep  # observe the backoff delays
+            await wait_for(lambda: driver.stats["open_failures"] >= 5)
+        finally:
+            asyncio.sleep = real_sleep
+        assert driver.state == "disconnected"
+        lines = warnings_of(caplog)
+        assert len(lines) == 1 and "does not exist" in lines[0] and str(link) in lines[0]
+        backoff = [s for s in sleeps if s >= 0.05][:5]
+        assert backoff[:3] == [0.05, 0.1, 0.2] and max(backoff) == 0.2  # doubled, capped
+        sensor = FakeSensor(link)
+        sensor.plug()
+        await wait_for(lambda: driver.stats["opens"] == 1)
+        sensor.write(encode_pskyr(5, 3, 10, 20, 30, 40))
+        await wait_for(lambda: len(samples) == 1)
+        driver.stop()
+        await asyncio.wait_for(task, 2.0)
+        sensor.unplug()
+
+    asyncio.run(scenario())
+
+
+def test_callback_errors_do_not_stop_the_driver(tmp_path: Path) -> None:
+    async def scenario() -> None:
+        link = tmp_path / "skylight"
+        sensor = FakeSensor(link)
+        sensor.plug()
+        seen: list[int] = []
+
+        def flaky(sample: PolarizationSample) -> None:
+            seen.append(sample.t_sensor_ms)
+            if sample.t_sensor_ms % 2:
+                raise RuntimeError("consumer bug")
+
+        driver = SkylightSerialDriver(str(link), on_sample=flaky, stall_timeout_s=5.0)
+        task = asyncio.create_task(driver.run())
+        await wait_for(lambda: driver.stats["opens"] == 1)
+        sensor.write(b"".join(encode_pskya(t, 0, 1.0, 0.3) for t in range(1, 7)))
+        await wait_for(lambda: len(seen) == 6)
+        assert driver.stats["callback_errors"] == 3 and driver.state == "ok"
+        driver.stop()
+        await asyncio.wait_for(task, 2.0)
+        sensor.unplug()
+
+    asyncio.run(scenario())
+
+
+def test_open_error_messages_name_the_cause() -> None:
+    # Permission errors cannot be provoked for real when the tests run as root, so the message
+    # is checked on the exception pyserial raises for EACCES.
+    exc = serial.SerialException(errno.EACCES, "could not open port /dev/skylight: [Errno 13]")
+    line = open_error_message("/dev/skylight", exc)
+    assert "dialout" in line and "/dev/skylight" in line and "\n" not in line
+    missing = serial.SerialException(errno.ENOENT, "could not open port /dev/x: [Errno 2]")
+    assert "does not exist" in open_error_message("/dev/x", missing)
+
+
+def test_rejects_bad_arguments() -> None:
+    with pytest.raises(ValueError):
+        SkylightSerialDriver("/dev/null", on_sample=None)
+    with pytest.raises(ValueError):
+        SkylightSerialDriver("/dev/null", baud=0, on_sample=print)
+    with pytest.raises(ValueError):
+        SkylightSerialDriver("/dev/null", on_sample=print, stall_timeout_s=0.0)
