@@ -176,6 +176,7 @@ class SkylightSerialDriver:
         self._last_valid = -math.inf
         self._stopping = False
         self._transport: asyncio.Transport | None = None
+        self._pause_task: asyncio.Future[None] | None = None
         self._last_logged: str | None = None
         self._callback_error_logged = False
 
@@ -258,10 +259,23 @@ class SkylightSerialDriver:
 
     # -- port lifecycle ----------------------------------------------------------------------
     def stop(self) -> None:
-        """Ask :meth:`run` to close the port and return."""
+        """Make :meth:`run` close the port and return (at once, also while it waits to retry)."""
         self._stopping = True
         if self._transport is not None:
             self._transport.abort()
+        if self._pause_task is not None:
+            self._pause_task.cancel()
+
+    async def _pause(self, delay: float) -> None:
+        """Sleep ``delay`` seconds before a retry; :meth:`stop` cuts it short."""
+        self._pause_task = asyncio.ensure_future(asyncio.sleep(delay))
+        try:
+            await self._pause_task
+        except asyncio.CancelledError:
+            if not self._stopping:
+                raise
+        finally:
+            self._pause_task = None
 
     async def run(self) -> None:
         """Open, read, reconnect; forever, until :meth:`stop` or cancellation."""
@@ -281,7 +295,7 @@ class SkylightSerialDriver:
                 self.stats["open_failures"] += 1
                 self._set_state(STATE_DISCONNECTED)
                 self._log_once(logging.WARNING, open_error_message(self.port, exc))
-                await asyncio.sleep(backoff)
+                await self._pause(backoff)
                 backoff = min(2.0 * backoff, self.backoff_max_s)
                 continue
             protocol = cast(_LineProtocol, proto)  # built by the factory above
@@ -297,8 +311,9 @@ class SkylightSerialDriver:
                 if not transport.is_closing():
                     transport.abort()
                 if not protocol.lost.done():
-                    # Wait for the transport to really close the fd before it is reopened.
-                    await asyncio.shield(protocol.lost)
+                    # Let the transport really close the fd before it is reopened (bounded, so
+                    # that a close stuck in the kernel cannot hang the driver).
+                    await asyncio.wait({protocol.lost}, timeout=2.0)
             if self._stopping:
                 break
             if outcome == STATE_STALLED:
@@ -323,7 +338,7 @@ class SkylightSerialDriver:
             )
             if self._last_valid >= opened_at:
                 backoff = self.backoff_initial_s  # this connection worked: retry promptly
-            await asyncio.sleep(backoff)
+            await self._pause(backoff)
             backoff = min(2.0 * backoff, self.backoff_max_s)
 
     async def _read_until_trouble(self, protocol: _LineProtocol, opened_at: float) -> str:

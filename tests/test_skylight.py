@@ -91,7 +91,7 @@ def test_zenith_mount_matches_model_2_1() -> None:
     # Rotating the unit by rho (counter-clockwise from above) moves its 0 axis to azimuth -rho.
     _, r1r, r2r = sk.zenith_mount(30.0 * DEG)
     np.testing.assert_allclose(r1r, [math.cos(0.5236), -math.sin(0.5236), 0.0], atol=1e-4)
-    np.testing.assert_allclose(r2r, np.cross(d, r1r) * -1.0, atol=1e-15)
+    np.testing.assert_allclose(r2r, np.cross(d, r1r), atol=1e-15)  # r2 is r1 turned left
 
 
 @pytest.mark.parametrize(
@@ -241,29 +241,31 @@ def test_resolve_ambiguity_cases() -> None:
 
 def _brute_force_minima(sun, e_b, w, roll, pitch):
     """All local minima of the cost, by a 36 000-point grid and golden-section refinement."""
-    tilt = c_bn(roll, pitch, 0.0)
-    u = e_b @ tilt.T
+    u = e_b @ c_bn(roll, pitch, 0.0).T  # tilted E-vectors, one per row
 
     def cost(psi):
-        cz, sz = math.cos(psi), math.sin(psi)
-        rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1.0]])
-        return float(np.sum(w * ((u @ rz.T) @ sun) ** 2) / np.sum(w))
+        psi = np.atleast_1d(psi)[:, None]
+        # s . R_z(psi) u, written out.
+        f = (sun[0] * (np.cos(psi) * u[:, 0] - np.sin(psi) * u[:, 1])
+             + sun[1] * (np.sin(psi) * u[:, 0] + np.cos(psi) * u[:, 1]) + sun[2] * u[:, 2])
+        return (f**2 @ w) / w.sum()
 
-    grid = np.linspace(0.0, 2 * math.pi, 36000, endpoint=False)
-    vals = np.array([cost(g) for g in grid])
+    n = 36000
+    grid = np.linspace(0.0, 2 * math.pi, n, endpoint=False)
+    vals = cost(grid)
+    is_min = (vals <= np.roll(vals, 1)) & (vals <= np.roll(vals, -1))
     found = []
-    for i in range(len(grid)):
-        if vals[i] <= vals[i - 1] and vals[i] <= vals[(i + 1) % len(grid)]:
-            lo, hi = grid[i] - 2 * math.pi / 36000, grid[i] + 2 * math.pi / 36000
-            gr = (math.sqrt(5) - 1) / 2
-            for _ in range(60):
-                m1, m2 = hi - gr * (hi - lo), lo + gr * (hi - lo)
-                if cost(m1) < cost(m2):
-                    hi = m2
-                else:
-                    lo = m1
-            x = 0.5 * (lo + hi) % (2 * math.pi)
-            found.append((cost(x), x))
+    gr = (math.sqrt(5) - 1) / 2
+    for g in grid[is_min]:
+        lo, hi = g - 2 * math.pi / n, g + 2 * math.pi / n
+        for _ in range(60):
+            m1, m2 = hi - gr * (hi - lo), lo + gr * (hi - lo)
+            if cost(m1)[0] < cost(m2)[0]:
+                hi = m2
+            else:
+                lo = m1
+        x = 0.5 * (lo + hi) % (2 * math.pi)
+        found.append((float(cost(x)[0]), x))
     return sorted(found)
 
 
@@ -330,6 +332,8 @@ def test_single_zenith_unit_round_trip_with_prior() -> None:
             n_valid += 1
             worst = max(worst, ang_err_deg(out, psi))
             assert var > 0.0
+        elif status == sk.LOW_DOP:  # the tilted unit looked almost at the sun
+            assert dops[0] < 0.01
         else:
             # Only where the prior cannot separate the roots: margin < 2 * 3 sigma = 30 deg.
             assert status == sk.AMBIGUOUS
@@ -496,20 +500,25 @@ def test_ring_mount_convention_fits_the_real_sky() -> None:
 
     def score(sign_az: float, sign_phi: float) -> tuple[float, float]:
         mounts = [sk.ring_mount(sign_az * az_body[k] * DEG, 45 * DEG) for k in units]
-        best = (-2.0, 0.0)
-        for off in np.arange(0.0, 360.0, 1.0) * DEG:
-            total, count = 0.0, 0
-            for i, y in enumerate(yaw):
-                C = c_bn(0.0, 0.0, off - y)
-                for j, (d, r1, r2) in enumerate(mounts):
-                    if math.isnan(meas[i, j]):
-                        continue
-                    e_b = C.T @ np.cross(sun, C @ d)
-                    pred = math.atan2(e_b @ r2, e_b @ r1)
-                    total += math.cos(2 * (pred - sign_phi * meas[i, j]))
-                    count += 1
-            best = max(best, (total / count, off))
-        return best
+        offsets = np.arange(0.0, 360.0, 1.0) * DEG
+        heading = offsets[:, None] - yaw[None, :]  # (offset, sample): level robot
+        ch, sh = np.cos(heading)[..., None], np.sin(heading)[..., None]
+        fit = np.zeros(len(offsets))
+        for j, (d, r1, r2) in enumerate(mounts):
+            # d in NED for every (offset, sample), then e = s x d rotated back to the body.
+            d_n = np.stack([ch[..., 0] * d[0] - sh[..., 0] * d[1],
+                            sh[..., 0] * d[0] + ch[..., 0] * d[1],
+                            np.full(heading.shape, d[2])], axis=-1)
+            e_n = np.cross(sun, d_n)
+            e_b = np.stack([ch[..., 0] * e_n[..., 0] + sh[..., 0] * e_n[..., 1],
+                            -sh[..., 0] * e_n[..., 0] + ch[..., 0] * e_n[..., 1],
+                            e_n[..., 2]], axis=-1)
+            pred = np.arctan2(e_b @ r2, e_b @ r1)
+            ok = ~np.isnan(meas[:, j])
+            fit += np.cos(2 * (pred[:, ok] - sign_phi * meas[ok, j])).sum(axis=1)
+        fit /= np.isfinite(meas).sum()
+        best = int(np.argmax(fit))
+        return float(fit[best]), float(offsets[best])
 
     fit, offset = score(1.0, 1.0)
     mirrored_phi = score(1.0, -1.0)[0]

@@ -1,8 +1,10 @@
 """Tests of the skylight sentence encoder/parser against a plain reference reading of the format.
 
 The reference below (framing, validation, rejection kind) is written independently of the parser:
-a byte-at-a-time state machine and regular expressions, straight from docs/serial-protocol.md.
-Across the property tests about 150 000 sentences are generated (see the batch sizes).
+regular expressions for framing and fields and a plain XOR loop, straight from
+docs/serial-protocol.md.
+Across the property tests over 100 000 sentences are generated: 250 x ~300 mutated, 100 x 250
+mixed (chunking), 200 x up to 120 valid (round trip).
 """
 
 from __future__ import annotations
@@ -362,7 +364,7 @@ def test_arbitrary_bytes_never_raise_and_match_reference(data: bytes, cuts: list
     assert parser.stats["noise"] == kinds["noise"]
 
 
-@settings(max_examples=80, deadline=None)
+@settings(max_examples=100, deadline=None)
 @given(st.integers(0, 2**32 - 1), st.lists(st.integers(1, 200), min_size=1, max_size=50))
 def test_chunking_does_not_change_sentences_or_counters(seed: int, sizes: list[int]) -> None:
     rng = random.Random(seed)

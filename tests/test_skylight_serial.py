@@ -219,6 +219,19 @@ def test_missing_port_logs_once_then_connects(
     asyncio.run(scenario())
 
 
+def test_stop_interrupts_the_retry_wait(tmp_path: Path) -> None:
+    async def scenario() -> None:
+        driver = make_driver(tmp_path / "absent", [], backoff_initial_s=30.0, backoff_max_s=30.0)
+        task = asyncio.create_task(driver.run())
+        await wait_for(lambda: driver.stats["open_failures"] == 1)
+        t0 = time.monotonic()
+        driver.stop()
+        await asyncio.wait_for(task, 2.0)
+        assert time.monotonic() - t0 < 1.0
+
+    asyncio.run(scenario())
+
+
 def test_callback_errors_do_not_stop_the_driver(tmp_path: Path) -> None:
     async def scenario() -> None:
         link = tmp_path / "skylight"

@@ -130,86 +130,113 @@ def _shift_occupancy(occ: np.ndarray, s: int, frac: float) -> np.ndarray:
 
 
 @njit(cache=True, nogil=True)
-def _convolve_line(line: np.ndarray, w: np.ndarray, buf: np.ndarray) -> None:
-    """line <- w (*) line, circular; w has an odd number of taps centred on its middle tap."""
+def _convolve_line(line: np.ndarray, w: np.ndarray, idx: np.ndarray, buf: np.ndarray) -> None:
+    """line <- w (*) line, circular; w has an odd number of taps centred on its middle tap.
+
+    ``idx`` lists the only positions of the line that may be non-zero; gathering just those (not
+    the whole line) halves the cost for a packet a few cells wide.
+    """
     n = line.shape[0]
     h = (w.shape[0] - 1) // 2
-    for i in range(n):
-        buf[i] = line[i]
-        line[i] = 0.0
-    # Scatter form: only the non-zero inputs cost anything.
-    for i in range(n):
-        v = buf[i]
+    for q in range(idx.shape[0]):
+        buf[q] = line[idx[q]]
+        line[idx[q]] = 0.0
+    for q in range(idx.shape[0]):
+        v = buf[q]
         if v == 0.0:
             continue
         # Explicit wrap instead of %: integer modulo dominated the cost of this loop.
-        idx = i - h
-        if idx < 0:
-            idx += n
+        t_idx = idx[q] - h
+        if t_idx < 0:
+            t_idx += n
         for t in range(w.shape[0]):
-            line[idx] += v * w[t]
-            idx += 1
-            if idx == n:
-                idx = 0
+            line[t_idx] += v * w[t]
+            t_idx += 1
+            if t_idx == n:
+                t_idx = 0
 
 
 @njit(cache=True, nogil=True)
-def _convolve_axis0_2d(V: np.ndarray, w: np.ndarray, occ1: np.ndarray, buf: np.ndarray) -> None:
+def _convolve_axis0_2d(
+    V: np.ndarray, w: np.ndarray, occ0: np.ndarray, occ1: np.ndarray, buf: np.ndarray
+) -> None:
+    idx = np.nonzero(occ0)[0]
     for j in range(V.shape[1]):
         if occ1[j]:
-            _convolve_line(V[:, j], w, buf)
+            _convolve_line(V[:, j], w, idx, buf)
 
 
 @njit(cache=True, nogil=True)
 def _convolve_axis0_3d(
-    V: np.ndarray, w: np.ndarray, occ1: np.ndarray, occ2: np.ndarray, buf: np.ndarray
+    V: np.ndarray,
+    w: np.ndarray,
+    occ0: np.ndarray,
+    occ1: np.ndarray,
+    occ2: np.ndarray,
+    buf: np.ndarray,
 ) -> None:
+    idx = np.nonzero(occ0)[0]
     for j in range(V.shape[1]):
         if not occ1[j]:
             continue
         for k in range(V.shape[2]):
             if occ2[k]:
-                _convolve_line(V[:, j, k], w, buf)
+                _convolve_line(V[:, j, k], w, idx, buf)
 
 
 @njit(cache=True, nogil=True)
-def _shift_line(line: np.ndarray, s: int, frac: float, buf: np.ndarray) -> None:
-    """line[i] <- (1 - frac) line[i - s] + frac line[i - s - 1], circular (0 <= s < n)."""
+def _shift_line(line: np.ndarray, s: int, frac: float, idx: np.ndarray, buf: np.ndarray) -> None:
+    """line[i] <- (1 - frac) line[i - s] + frac line[i - s - 1], circular (0 <= s < n).
+
+    Scatter form over the possibly non-zero positions ``idx`` only.
+    """
     n = line.shape[0]
-    for i in range(n):
-        buf[i] = line[i]
+    for q in range(idx.shape[0]):
+        buf[q] = line[idx[q]]
+        line[idx[q]] = 0.0
     keep = 1.0 - frac
-    a = n - s  # source index of cell 0 is -s, wrapped; b trails a by one cell
-    if a == n:
-        a = 0
-    b = a - 1
-    if b < 0:
-        b = n - 1
-    for i in range(n):
-        line[i] = keep * buf[a] + frac * buf[b]
-        b = a
-        a += 1
-        if a == n:
-            a = 0
+    for q in range(idx.shape[0]):
+        v = buf[q]
+        if v == 0.0:
+            continue
+        a = idx[q] + s
+        if a >= n:
+            a -= n
+        line[a] += keep * v
+        if frac > 0.0:
+            a += 1
+            if a == n:
+                a = 0
+            line[a] += frac * v
 
 
 @njit(cache=True, nogil=True)
-def _shift_axis0_2d(V: np.ndarray, s: int, frac: float, occ1: np.ndarray, buf: np.ndarray) -> None:
+def _shift_axis0_2d(
+    V: np.ndarray, s: int, frac: float, occ0: np.ndarray, occ1: np.ndarray, buf: np.ndarray
+) -> None:
+    idx = np.nonzero(occ0)[0]
     for j in range(V.shape[1]):
         if occ1[j]:
-            _shift_line(V[:, j], s, frac, buf)
+            _shift_line(V[:, j], s, frac, idx, buf)
 
 
 @njit(cache=True, nogil=True)
 def _shift_axis0_3d(
-    V: np.ndarray, s: int, frac: float, occ1: np.ndarray, occ2: np.ndarray, buf: np.ndarray
+    V: np.ndarray,
+    s: int,
+    frac: float,
+    occ0: np.ndarray,
+    occ1: np.ndarray,
+    occ2: np.ndarray,
+    buf: np.ndarray,
 ) -> None:
+    idx = np.nonzero(occ0)[0]
     for j in range(V.shape[1]):
         if not occ1[j]:
             continue
         for k in range(V.shape[2]):
             if occ2[k]:
-                _shift_line(V[:, j, k], s, frac, buf)
+                _shift_line(V[:, j, k], s, frac, idx, buf)
 
 
 @njit(cache=True, nogil=True)
@@ -261,9 +288,9 @@ def _update_2d_core(
     """The 2D update given P's occupancy; also returns the (tight) occupancy of the result."""
     buf = np.empty(max(P.shape[0], P.shape[1]))
     # Excitation in place: P <- E * P (axis 0 then axis 1; each pass widens that axis' support).
-    _convolve_axis0_2d(P, exc0, occ1, buf)
+    _convolve_axis0_2d(P, exc0, occ0, occ1, buf)
     occ0 = _dilate(occ0, (exc0.shape[0] - 1) // 2)
-    _convolve_axis0_2d(P.T, exc1, occ0, buf)
+    _convolve_axis0_2d(P.T, exc1, occ1, occ0, buf)
     occ1 = _dilate(occ1, (exc1.shape[0] - 1) // 2)
     # Inhibition from the excited activity, into the scratch array.
     for i in range(P.shape[0]):
@@ -271,9 +298,9 @@ def _update_2d_core(
             for j in range(P.shape[1]):
                 if occ1[j]:
                     work[i, j] = P[i, j]
-    _convolve_axis0_2d(work, inh0, occ1, buf)
+    _convolve_axis0_2d(work, inh0, occ0, occ1, buf)
     occ0 = _dilate(occ0, (inh0.shape[0] - 1) // 2)
-    _convolve_axis0_2d(work.T, inh1, occ0, buf)
+    _convolve_axis0_2d(work.T, inh1, occ1, occ0, buf)
     occ1 = _dilate(occ1, (inh1.shape[0] - 1) // 2)
     # Subtract, global inhibition, rectify; everything outside occ0 x occ1 is already zero.
     total = 0.0
@@ -366,11 +393,11 @@ def _update_3d_core(
     buf = np.empty(max(P.shape[0], max(P.shape[1], P.shape[2])))
     # Excitation in place, axis by axis. Views put the filtered axis first; for axis 2 the view
     # (2, 1, 0) keeps the innermost loop on the contiguous axis of P.
-    _convolve_axis0_3d(P, exc0, occ1, occ2, buf)
+    _convolve_axis0_3d(P, exc0, occ0, occ1, occ2, buf)
     occ0 = _dilate(occ0, (exc0.shape[0] - 1) // 2)
-    _convolve_axis0_3d(P.transpose((1, 0, 2)), exc1, occ0, occ2, buf)
+    _convolve_axis0_3d(P.transpose((1, 0, 2)), exc1, occ1, occ0, occ2, buf)
     occ1 = _dilate(occ1, (exc1.shape[0] - 1) // 2)
-    _convolve_axis0_3d(P.transpose((2, 1, 0)), exc2, occ1, occ0, buf)
+    _convolve_axis0_3d(P.transpose((2, 1, 0)), exc2, occ2, occ1, occ0, buf)
     occ2 = _dilate(occ2, (exc2.shape[0] - 1) // 2)
     for i in range(P.shape[0]):
         if not occ0[i]:
@@ -381,11 +408,11 @@ def _update_3d_core(
             for k in range(P.shape[2]):
                 if occ2[k]:
                     work[i, j, k] = P[i, j, k]
-    _convolve_axis0_3d(work, inh0, occ1, occ2, buf)
+    _convolve_axis0_3d(work, inh0, occ0, occ1, occ2, buf)
     occ0 = _dilate(occ0, (inh0.shape[0] - 1) // 2)
-    _convolve_axis0_3d(work.transpose((1, 0, 2)), inh1, occ0, occ2, buf)
+    _convolve_axis0_3d(work.transpose((1, 0, 2)), inh1, occ1, occ0, occ2, buf)
     occ1 = _dilate(occ1, (inh1.shape[0] - 1) // 2)
-    _convolve_axis0_3d(work.transpose((2, 1, 0)), inh2, occ1, occ0, buf)
+    _convolve_axis0_3d(work.transpose((2, 1, 0)), inh2, occ2, occ1, occ0, buf)
     occ2 = _dilate(occ2, (inh2.shape[0] - 1) // 2)
     total = 0.0
     # Rectification leaves far fewer cells than the dilated bounds; record the tight occupancy so
@@ -472,10 +499,10 @@ def _shift_2d_core(P: np.ndarray, d0: float, d1: float, occ0: np.ndarray, occ1: 
     s0, f0 = _split_shift(d0, P.shape[0])
     s1, f1 = _split_shift(d1, P.shape[1])
     if s0 != 0 or f0 > 0.0:
-        _shift_axis0_2d(P, s0, f0, occ1, buf)
+        _shift_axis0_2d(P, s0, f0, occ0, occ1, buf)
         occ0 = _shift_occupancy(occ0, s0, f0)
     if s1 != 0 or f1 > 0.0:
-        _shift_axis0_2d(P.T, s1, f1, occ0, buf)
+        _shift_axis0_2d(P.T, s1, f1, occ1, occ0, buf)
 
 
 @njit(cache=True, nogil=True)
@@ -500,13 +527,13 @@ def _shift_3d_core(
     s1, f1 = _split_shift(d1, P.shape[1])
     s2, f2 = _split_shift(d2, P.shape[2])
     if s0 != 0 or f0 > 0.0:
-        _shift_axis0_3d(P, s0, f0, occ1, occ2, buf)
+        _shift_axis0_3d(P, s0, f0, occ0, occ1, occ2, buf)
         occ0 = _shift_occupancy(occ0, s0, f0)
     if s1 != 0 or f1 > 0.0:
-        _shift_axis0_3d(P.transpose((1, 0, 2)), s1, f1, occ0, occ2, buf)
+        _shift_axis0_3d(P.transpose((1, 0, 2)), s1, f1, occ1, occ0, occ2, buf)
         occ1 = _shift_occupancy(occ1, s1, f1)
     if s2 != 0 or f2 > 0.0:
-        _shift_axis0_3d(P.transpose((2, 1, 0)), s2, f2, occ1, occ0, buf)
+        _shift_axis0_3d(P.transpose((2, 1, 0)), s2, f2, occ2, occ1, occ0, buf)
 
 
 # -------------------------------------------------------------------------------------------------

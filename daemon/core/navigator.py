@@ -115,9 +115,12 @@ class Navigator:
             mu_v=p.mu_v, mu_g=p.mu_g, mu_h=p.mu_h, mu_psi=p.mu_psi, s_max=p.s_max,
             gc_scale=p.gc_match_scale_cells, hd_scale=p.hd_match_scale_cells,
             alpha=p.relax_alpha, relax_iterations=p.relax_iterations)
-        # network cells stored with each template, for view-cell injection (3.3)
-        self._tmpl_hd = np.zeros((0, 2), np.float32)
-        self._tmpl_gc = np.zeros((0, 3), np.float32)
+        # Heading gate of the template search: two views overlap by at least half the image (the
+        # store's minimum overlap) only when their headings differ by less than half the field of
+        # view; the search window widens that by its own half-width.
+        self._heading_gate = 0.5 * p.camera_fov_rad + (p.offset_window_px + 1) / p.k_px_per_rad
+        # network cells stored with each template, for view-cell injection (3.3); row = template id
+        self._tmpl_cells = _Rows(5)
         self._prev_profile: np.ndarray | None = None
         self._prev_image: np.ndarray | None = None
         self._prev_heading = math.nan  # last valid absolute heading (absolute mode)
@@ -169,7 +172,7 @@ class Navigator:
             query = self.templates.make_template(norm)
             if p.mode == "absolute" and sky_ok:
                 res = self.templates.match_absolute(query, psi_meas, p.k_px_per_rad,
-                                                    p.offset_window_px, p.camera_fov_rad,
+                                                    p.offset_window_px, self._heading_gate,
                                                     fallback_rho=p.baseline_shift_px)
             else:
                 res = self.templates.match_baseline(query, p.baseline_shift_px)
@@ -210,9 +213,9 @@ class Navigator:
         stage["odometry"] = t2 - t1
 
         # --- head-direction network (3.1) ---
-        if not tmpl_new and tmpl_id >= 0 and tmpl_id < self._tmpl_hd.shape[0]:
-            c = self._tmpl_hd[tmpl_id]
-            self.hd.inject_cells(float(c[0]), float(c[1]), p.view_cell_energy)
+        if not tmpl_new and 0 <= tmpl_id < len(self._tmpl_cells):
+            c = self._tmpl_cells[tmpl_id]
+            self.hd.inject_cells(float(c[3]), float(c[4]), p.view_cell_energy)
         if sky_ok:
             # ours: the absolute heading enters the network as injected activity, weighted by its
             # confidence, so the packet cannot drift (MODEL 3.1, last paragraph)
@@ -230,8 +233,8 @@ class Navigator:
         stage["head_direction"] = t3 - t2
 
         # --- grid cells (3.2) and dead reckoning ---
-        if not tmpl_new and tmpl_id >= 0 and tmpl_id < self._tmpl_gc.shape[0]:
-            c = self._tmpl_gc[tmpl_id]
+        if not tmpl_new and 0 <= tmpl_id < len(self._tmpl_cells):
+            c = self._tmpl_cells[tmpl_id]
             self.gc.inject_cells(float(c[0]), float(c[1]), float(c[2]), p.view_cell_energy)
         self.gc.step(speed, climb, heading, inp.dt_s)
         dist = speed * inp.dt_s
@@ -243,8 +246,7 @@ class Navigator:
         gc_c = np.asarray(self.gc.centre_cells(), np.float32)
         hd_c = np.asarray(self.hd.centre_cells(), np.float32)
         if tmpl_new:
-            self._tmpl_hd = _append_row(self._tmpl_hd, hd_c)
-            self._tmpl_gc = _append_row(self._tmpl_gc, gc_c)
+            self._tmpl_cells.append(np.concatenate([gc_c, hd_c]))
 
         # --- topological map (5.4, 5.5) ---
         if tmpl_id >= 0:
@@ -277,6 +279,24 @@ def _no_clock() -> float:
     return 0.0
 
 
-def _append_row(a: np.ndarray, row: np.ndarray) -> np.ndarray:
-    # amortised growth is not needed here: one small row per new template, far below matching cost
-    return np.vstack([a, row[None, :]])
+class _Rows:
+    """A growing float32 table (amortised doubling), one row per template."""
+
+    def __init__(self, width: int, capacity: int = 1024) -> None:
+        self._a = np.zeros((capacity, width), np.float32)
+        self._n = 0
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __getitem__(self, i: int) -> np.ndarray:
+        return self._a[i]
+
+    def append(self, row: np.ndarray) -> None:
+        if self._n == self._a.shape[0]:
+            self._a = np.concatenate([self._a, np.zeros_like(self._a)])
+        self._a[self._n] = row
+        self._n += 1
+
+    def array(self) -> np.ndarray:
+        return self._a[: self._n]

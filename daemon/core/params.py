@@ -34,7 +34,9 @@ class NavParams:
     camera_fov_deg: float = 90.0  # horizontal field of view of the (cropped) image
     offset_window_px: int = 2  # e in (4.6)
     baseline_shift_px: int = 16  # rho of the full shift search
-    vt_threshold: float = 0.35  # match distance below which a template is recognised
+    # match distance below which a template is recognised (scene- and camera-dependent: calibrate
+    # from the precision-recall curve of `skynav eval`; 0.1 suits the simulated world)
+    vt_threshold: float = 0.1
     # --- visual odometry (4.7, 4.8) ---
     k_v: float = 1.0  # speed per unit of profile difference (m/s); unused with an external speed
     v_max: float = 5.0

@@ -34,7 +34,7 @@ import math
 import numpy as np
 from numba import njit
 
-from .angles import rot_x, rot_y, wrap_2pi, wrap_pi
+from .angles import rot_x, rot_y, rot_z, wrap_2pi, wrap_pi
 from .errors import ParameterError
 
 # Status codes of solve_heading (index into STATUS_NAMES).
@@ -464,6 +464,42 @@ def _gauss_newton_variance(
 
 
 @njit(cache=True, nogil=True)
+def _misfit_angle_rms(
+    psi: float,
+    sun_n: np.ndarray,
+    e_b: np.ndarray,
+    d_b: np.ndarray,
+    w: np.ndarray,
+    roll: float,
+    pitch: float,
+) -> float:
+    """Weighted rms angle [rad] between the measured and the Rayleigh E-vectors at heading psi.
+
+    Per unit, e . s = sin(delta) sin(g) for an E-vector turned by delta from the Rayleigh one
+    (g the scattering angle), so delta = asin(|e . s| / sin g). The raw cost shrinks with sin g;
+    this angle does not, which makes the gate mean the same thing for every unit and sun
+    position. Units looking within ~0.1 mrad of the sun or anti-sun carry no weight here.
+    """
+    c_bn = rot_z(psi) @ rot_y(pitch) @ rot_x(roll)
+    total = 0.0
+    w_sum = 0.0
+    for i in range(e_b.shape[0]):
+        e_n = c_bn @ np.ascontiguousarray(e_b[i])
+        d_n = c_bn @ np.ascontiguousarray(d_b[i])
+        cross = np.cross(sun_n, d_n)
+        sin_g = math.sqrt(cross[0] ** 2 + cross[1] ** 2 + cross[2] ** 2)
+        if sin_g < 1.0e-4:
+            continue
+        f = e_n[0] * sun_n[0] + e_n[1] * sun_n[1] + e_n[2] * sun_n[2]
+        delta = math.asin(min(1.0, abs(f) / sin_g))
+        total += w[i] * delta * delta
+        w_sum += w[i]
+    if w_sum <= 0.0:
+        return 0.0
+    return math.sqrt(total / w_sum)
+
+
+@njit(cache=True, nogil=True)
 def solve_heading(
     sun_az: float,
     sun_alt: float,
@@ -475,13 +511,13 @@ def solve_heading(
     unit_weights: np.ndarray,
     roll: float,
     pitch: float,
-    prior_psi: float = np.nan,
-    prior_sigma: float = np.nan,
+    prior_psi: float | None = None,
+    prior_sigma: float | None = None,
     min_dop: float = 0.1,
     min_sun_alt: float = 0.0,
     max_sun_alt: float = 1.4835298641951802,  # 85 deg
     min_units: int = 1,
-    max_residual: float = 0.25,
+    max_residual: float = 0.3490658503988659,  # 20 deg
     cost_ratio: float = 4.0,
     min_cost_gap: float = 1.0e-3,
     phi_sigma: float = 0.017453292519943295,  # 1 deg
@@ -496,12 +532,13 @@ def solve_heading(
     d, r1, r2 : (K, 3) unit mounts in the body frame (FRD), see :func:`ring_mount`.
     unit_weights : (K,) configuration weights >= 0 (0 disables a bad unit).
     roll, pitch : vehicle attitude, rad (C_b^n = R_z(psi) R_y(pitch) R_x(roll)).
-    prior_psi, prior_sigma : heading prior and its standard deviation, rad; NaN = no prior.
+    prior_psi, prior_sigma : heading prior and its standard deviation, rad; NaN or None = no
+        prior (None, not NaN, is the default: numba's on-disk cache cannot match a NaN default).
     min_dop : units below this DoP are ignored.
     min_sun_alt, max_sun_alt : sun altitude window, rad; above it the heading is unobservable.
     min_units : fewest units (with DoP >= min_dop) needed.
-    max_residual : largest accepted rms of e . s at the fit (dimensionless, ~ sin of the E-vector
-        misfit angle times sin of the scattering angle).
+    max_residual : largest accepted weighted rms misfit angle [rad] at the fitted heading between
+        each measured E-vector and the Rayleigh E-vector (see :func:`_misfit_angle_rms`).
     cost_ratio, min_cost_gap : the second minimum is rejected by the data alone when its cost
         exceeds both cost_ratio * cost_best and cost_best + min_cost_gap.
     phi_sigma : AoP noise of a unit at DoP 1, rad; it sets the variance floor (see below).
@@ -553,6 +590,7 @@ def solve_heading(
         return np.nan, np.nan, LOW_DOP
     e_b = np.empty((n, 3))
     e_perp = np.empty((n, 3))
+    d_u = np.empty((n, 3))
     w = np.empty(n)
     dop_u = np.empty(n)
     j = 0
@@ -562,6 +600,7 @@ def solve_heading(
             for m in range(3):
                 e_b[j, m] = cp * r1[i, m] + sp * r2[i, m]
                 e_perp[j, m] = -sp * r1[i, m] + cp * r2[i, m]
+                d_u[j, m] = d[i, m]
             dop_u[j] = min(dops[i], 1.0)
             w[j] = unit_weights[i] * dop_u[j]
             j += 1
@@ -583,7 +622,7 @@ def solve_heading(
     if curvature < _MIN_CURVATURE:
         return np.nan, np.nan, SINGULAR
 
-    if math.sqrt(max(cost_best, 0.0)) > max_residual:
+    if _misfit_angle_rms(psi_best, sun_n, e_b, d_u, w, roll, pitch) > max_residual:
         return np.nan, np.nan, HIGH_RESIDUAL
 
     if math.isnan(psi_second):
@@ -595,7 +634,9 @@ def solve_heading(
     )
     if separated:
         return psi_best, variance, VALID
-    psi, _margin = resolve_ambiguity(psi_best, psi_second, prior_psi, prior_sigma)
+    prior = np.nan if prior_psi is None else prior_psi
+    prior_sd = np.nan if prior_sigma is None else prior_sigma
+    psi, _margin = resolve_ambiguity(psi_best, psi_second, prior, prior_sd)
     if math.isnan(psi):
         return np.nan, np.nan, AMBIGUOUS
     if psi != psi_best:

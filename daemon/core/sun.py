@@ -377,7 +377,7 @@ def sun_position(
     lat_deg: float,
     lon_deg: float,
     elevation_m: float = 0.0,
-    delta_t_s: float = np.nan,
+    delta_t_s: float | None = None,
 ) -> tuple[float, float]:
     """Sun azimuth and true altitude seen from a site at a UTC instant.
 
@@ -386,7 +386,8 @@ def sun_position(
     unix_time_s : POSIX time, UTC seconds since 1970-01-01 (taken as UT1).
     lat_deg, lon_deg : geodetic latitude (north positive) and longitude (east positive), degrees.
     elevation_m : observer height above the ellipsoid, metres (parallax only: a tiny effect).
-    delta_t_s : TT - UT1 in seconds; NaN uses :func:`delta_t_estimate`.
+    delta_t_s : TT - UT1 in seconds; NaN or None (the default) uses :func:`delta_t_estimate`.
+        (None rather than NaN as the default: numba's on-disk cache cannot match a NaN default.)
 
     Returns
     -------
@@ -396,7 +397,8 @@ def sun_position(
     _check_site(lat_deg, lon_deg, elevation_m)
     if not math.isfinite(unix_time_s):
         raise ParameterError("unix_time_s", unix_time_s, "finite POSIX seconds")
-    return _sun_position_checked(unix_time_s, lat_deg, lon_deg, elevation_m, delta_t_s)
+    dt_s = np.nan if delta_t_s is None else delta_t_s
+    return _sun_position_checked(unix_time_s, lat_deg, lon_deg, elevation_m, dt_s)
 
 
 @njit(cache=True, nogil=True)
@@ -405,10 +407,11 @@ def sun_positions(
     lat_deg: float,
     lon_deg: float,
     elevation_m: float = 0.0,
-    delta_t_s: float = np.nan,
+    delta_t_s: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """:func:`sun_position` for an array of POSIX times at one site: (azimuth_rad, altitude_rad)."""
     _check_site(lat_deg, lon_deg, elevation_m)
+    dt_s = np.nan if delta_t_s is None else delta_t_s
     n = unix_times.shape[0]
     az = np.empty(n)
     alt = np.empty(n)
@@ -416,7 +419,7 @@ def sun_positions(
         t = unix_times[i]
         if not math.isfinite(t):
             raise ParameterError("unix_times", t, "finite POSIX seconds")
-        az[i], alt[i] = _sun_position_checked(t, lat_deg, lon_deg, elevation_m, delta_t_s)
+        az[i], alt[i] = _sun_position_checked(t, lat_deg, lon_deg, elevation_m, dt_s)
     return az, alt
 
 

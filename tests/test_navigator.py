@@ -1,0 +1,117 @@
+"""The whole model in closed loop on the simulated rover, judged against the simulator's ground truth."""
+
+from __future__ import annotations
+
+import collections
+import math
+
+import numpy as np
+import pytest
+
+from skynav.core.errors import ParameterError
+from skynav.core.navigator import FrameInput, HeadingInput, Navigator
+from skynav.core.params import NavParams
+from skynav.hil.rover_sim import RoverSim, SimConfig
+
+
+@pytest.fixture(scope="module")
+def two_laps():
+    sim = RoverSim(SimConfig(seed=5, laps=2, side_m=20.0))
+    return list(sim.steps())
+
+
+def _drive(steps, params: NavParams, heading_sigma_deg: float = 1.0, seed: int = 0):
+    nav = Navigator(params)
+    nav.reset(steps[0].x_m, steps[0].y_m, 0.0, steps[0].heading_rad)
+    rng = np.random.default_rng(seed)
+    outs = []
+    for st in steps:
+        noisy = st.heading_rad + math.radians(heading_sigma_deg) * rng.standard_normal()
+        h = HeadingInput(noisy, math.radians(heading_sigma_deg) ** 2, True)
+        outs.append(nav.step(FrameInput(st.image, 0.1, h, speed_mps=st.speed_mps, t_s=st.t_s)))
+    return nav, outs
+
+
+def _heading_err_deg(a: float, b: float) -> float:
+    return abs(math.degrees(math.remainder(a - b, 2 * math.pi)))
+
+
+def test_absolute_mode_tracks_truth_and_reuses_the_map(two_laps) -> None:
+    nav, outs = _drive(two_laps, NavParams(mode="absolute"))
+    lap = len(two_laps) // 2
+    pos_err = [math.hypot(o.x_m - s.x_m, o.y_m - s.y_m) for o, s in zip(outs, two_laps, strict=True)]
+    # 160 m driven with exact speed and a 1-degree compass: odometry alone would drift ~1 m at most
+    assert np.median(pos_err) < 1.0
+    assert max(pos_err) < 4.0
+    # the second lap revisits: most of its frames land on existing nodes instead of creating new ones
+    second = collections.Counter(o.node_event for o in outs[lap:])
+    assert second["revisited"] + second["closed_loop"] + second["stayed"] > 0.5 * (len(outs) - lap)
+    # the reported heading is the skylight heading; the head-direction packet agrees within a cell
+    assert all(o.heading_valid and o.heading_source == "skylight" for o in outs)
+    assert _heading_err_deg(nav.hd.heading_rad(), two_laps[-1].heading_rad) < 10.0
+    assert {o.match_mode for o in outs} == {"absolute"}
+
+
+def test_absolute_heading_beats_baseline_on_the_same_run(two_laps) -> None:
+    _, abs_out = _drive(two_laps, NavParams(mode="absolute"))
+    _, base_out = _drive(two_laps, NavParams(mode="baseline"))
+    e_abs = [_heading_err_deg(o.heading_rad, s.heading_rad) for o, s in zip(abs_out, two_laps, strict=True)]
+    e_base = [_heading_err_deg(o.heading_rad, s.heading_rad) for o, s in zip(base_out, two_laps, strict=True)]
+    assert np.median(e_abs) < 2.0
+    assert np.median(e_base) > np.median(e_abs)
+    assert not any(o.heading_valid for o in base_out)  # baseline never claims an absolute heading
+    # baseline compares every template at every shift; absolute only the heading candidates
+    n_abs = sum(o.match_comparisons for o in abs_out)
+    n_base = sum(o.match_comparisons for o in base_out)
+    assert n_base > 5 * n_abs
+
+
+def test_invalid_heading_falls_back_and_is_never_reported_valid(two_laps) -> None:
+    nav = Navigator(NavParams(mode="absolute"))
+    s0 = two_laps[0]
+    nav.reset(s0.x_m, s0.y_m, 0.0, s0.heading_rad)
+    outs = [nav.step(FrameInput(s.image, 0.1, HeadingInput(), speed_mps=s.speed_mps))
+            for s in two_laps[:30]]
+    assert not any(o.heading_valid for o in outs)
+    assert all(o.heading_source == "network" for o in outs)
+    assert {o.match_mode for o in outs[1:]} == {"baseline"}
+    # a sample whose sigma exceeds the gate is not fused either
+    wide = HeadingInput(s0.heading_rad, math.radians(30.0) ** 2, True)
+    assert not nav.step(FrameInput(s0.image, 0.1, wide, speed_mps=0.0)).heading_valid
+
+
+def test_external_speed_is_used_and_reported(two_laps) -> None:
+    nav = Navigator()
+    s0 = two_laps[0]
+    nav.reset(0.0, 0.0, 0.0, 0.0)
+    h = HeadingInput(0.0, 1e-4, True)
+    out = nav.step(FrameInput(s0.image, 0.5, h, speed_mps=2.0))
+    assert out.speed_source == "external"
+    out = nav.step(FrameInput(s0.image, 0.5, h, speed_mps=2.0))
+    assert out.x_m == pytest.approx(2.0, abs=1e-9)  # 2 m/s for 2 x 0.5 s north, first step included
+    out = nav.step(FrameInput(two_laps[5].image, 0.1, h))
+    assert out.speed_source == "visual"
+
+
+def test_timer_gives_stage_times_and_core_reads_no_clock(two_laps) -> None:
+    ticks = iter(range(1000))
+    nav = Navigator()
+    out = nav.step(FrameInput(two_laps[0].image, 0.1, HeadingInput(0.0, 1e-4, True)),
+                   timer=lambda: float(next(ticks)))
+    assert set(out.stage_s) == {"templates", "odometry", "head_direction", "grid_cells", "topomap",
+                                "total"}
+    assert out.stage_s["total"] == 5.0  # six clock reads, one per stage boundary
+    assert nav.step(FrameInput(two_laps[1].image, 0.1)).stage_s == {}
+
+
+@pytest.mark.parametrize(("field", "value"), [("mode", "relative"), ("gc_n", 1), ("patch_size", 4),
+                                               ("vt_threshold", -1.0), ("camera_fov_deg", math.nan)])
+def test_bad_parameters_name_the_field(field: str, value: object) -> None:
+    with pytest.raises(ParameterError) as e:
+        NavParams(**{field: value})
+    assert e.value.name == field
+
+
+def test_bad_dt_is_rejected() -> None:
+    with pytest.raises(ValueError, match="dt_s"):
+        Navigator().step(FrameInput(None, -0.1))
