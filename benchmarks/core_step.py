@@ -2,8 +2,10 @@
 
     python benchmarks/core_step.py [--frames 300] [--sizes 1000 10000]
 
-For each map size N the store is pre-filled with N random templates (random headings) and the map with N
-random nodes and edges, then the simulated rover's frames are stepped through the core in absolute and in
+For each map size N the store is pre-filled with N random templates (random headings) and the map
+with N
+random nodes and edges, then the simulated rover's frames are stepped through the core in absolute
+and in
 baseline mode, in one run, so that the ratio of template-matching times is measured under the same
 conditions. Network sizes are NeuroSLAM's (36 x 36 head direction, 36^3 grid cells).
 """
@@ -15,7 +17,6 @@ import math
 import time
 
 import numpy as np
-
 from skynav.core.navigator import FrameInput, HeadingInput, Navigator
 from skynav.core.params import NavParams
 from skynav.core.topomap import TopoMap
@@ -25,11 +26,15 @@ from skynav.hil.rover_sim import RoverSim, SimConfig
 def prefill(nav: Navigator, n: int, rng: np.random.Generator) -> None:
     """N random templates and N random nodes (a chain with a few random extra links)."""
     p = nav.params
-    shape = (p.template_width,) if p.template_kind == "scanline" else (
-        p.template_height, p.template_width)
+    shape = (
+        (p.template_width,)
+        if p.template_kind == "scanline"
+        else (p.template_height, p.template_width)
+    )
     for _ in range(n):
-        nav.templates.add(rng.normal(0.0, 1.0, shape).astype(np.float32),
-                          float(rng.uniform(0, 2 * math.pi)))
+        nav.templates.add(
+            rng.normal(0.0, 1.0, shape).astype(np.float32), float(rng.uniform(0, 2 * math.pi))
+        )
         nav._tmpl_cells.append(rng.uniform(0, 36, 5).astype(np.float32))
     src = np.concatenate([np.arange(n - 1), rng.integers(0, n, n // 10)]).astype(np.int32)
     dst = np.concatenate([np.arange(1, n), rng.integers(0, n, n // 10)]).astype(np.int32)
@@ -37,14 +42,19 @@ def prefill(nav: Navigator, n: int, rng: np.random.Generator) -> None:
     pos = np.column_stack([rng.uniform(-500, 500, (n, 3)), rng.uniform(0, 2 * math.pi, n)])
     delta = pos[dst[keep], :3] - pos[src[keep], :3]
     arrays = {
-        "pos": pos, "template_id": np.arange(n, dtype=np.int32),
+        "pos": pos,
+        "template_id": np.arange(n, dtype=np.int32),
         "gc_centre": rng.uniform(0, 36, (n, 3)).astype(np.float32),
         "hd_centre": rng.uniform(0, 36, (n, 2)).astype(np.float32),
         "created_t": np.arange(n, dtype=np.float64),
-        "edge_src": src[keep], "edge_dst": dst[keep], "edge_delta": delta,
+        "edge_src": src[keep],
+        "edge_dst": dst[keep],
+        "edge_delta": delta,
         "edge_bearing": np.arctan2(delta[:, 1], delta[:, 0]) % (2 * math.pi),
-        "current": np.array([n - 1]), "displacement": np.zeros(3),
-        "gc_dims": np.array([36, 36, 36]), "hd_dims": np.array([36, 36]),
+        "current": np.array([n - 1]),
+        "displacement": np.zeros(3),
+        "gc_dims": np.array([36, 36, 36]),
+        "hd_dims": np.array([36, 36]),
     }
     nav.map = TopoMap.from_arrays(arrays)
 
@@ -57,8 +67,10 @@ def run(mode: str, n: int, frames, kind: str) -> dict[str, np.ndarray]:
     comparisons = []
     for i, st in enumerate(frames):
         h = HeadingInput(st.heading_rad + math.radians(1) * rng.standard_normal(), 3e-4, True)
-        out = nav.step(FrameInput(st.image, 0.1, h, speed_mps=st.speed_mps, t_s=st.t_s),
-                       timer=time.perf_counter)
+        out = nav.step(
+            FrameInput(st.image, 0.1, h, speed_mps=st.speed_mps, t_s=st.t_s),
+            timer=time.perf_counter,
+        )
         if i < 10:  # warm-up (compilation, caches)
             continue
         comparisons.append(out.match_comparisons)
@@ -83,18 +95,26 @@ def main() -> None:
         if len(frames) >= args.frames + 10:
             break
     order = ["templates", "odometry", "head_direction", "grid_cells", "topomap", "total"]
-    print(f"core step, {args.kind} templates 64x32, HD 36x36, GC 36^3, {args.frames} frames "
-          "(median / p99 ms)")
+    print(
+        f"core step, {args.kind} templates 64x32, HD 36x36, GC 36^3, {args.frames} frames "
+        "(median / p99 ms)"
+    )
     for n in args.sizes:
         results = {m: run(m, n, frames, args.kind) for m in ("absolute", "baseline")}
         for mode, r in results.items():
-            cells = "  ".join(f"{k} {np.median(r[k]):.3f}/{np.percentile(r[k], 99):.3f}"
-                              for k in order)
-            print(f"N={n:>6} {mode:<8} {cells}  comparisons/frame {np.median(r['comparisons']):.0f}")
+            cells = "  ".join(
+                f"{k} {np.median(r[k]):.3f}/{np.percentile(r[k], 99):.3f}" for k in order
+            )
+            print(
+                f"N={n:>6} {mode:<8} {cells}  comparisons/frame {np.median(r['comparisons']):.0f}"
+            )
         ratio = np.median(results["baseline"]["templates"]) / np.median(
-            results["absolute"]["templates"])
-        print(f"N={n:>6} template matching baseline/absolute = {ratio:.1f}x; map bytes/node "
-              f"{results['absolute']['bytes_per_node'][0]:.0f}")
+            results["absolute"]["templates"]
+        )
+        print(
+            f"N={n:>6} template matching baseline/absolute = {ratio:.1f}x; map bytes/node "
+            f"{results['absolute']['bytes_per_node'][0]:.0f}"
+        )
 
 
 if __name__ == "__main__":

@@ -1,6 +1,8 @@
-"""The daemon's configuration: one TOML file, every key declared here with its default and its check.
+"""The daemon's configuration: one TOML file, every key declared here with its default and its
+check.
 
-A wrong key or value is one :class:`ConfigError` naming the key (``section.key``) and what it accepts,
+A wrong key or value is one :class:`ConfigError` naming the key (``section.key``) and what it
+accepts,
 raised at start, never a traceback later. ``skynav config show`` prints the effective configuration;
 ``skynav config check FILE`` validates a file. The ``[model]`` section takes any field of
 :class:`~skynav.core.params.NavParams` and is validated by it.
@@ -31,6 +33,7 @@ Check = Callable[[Any], str | None]  # returns None when fine, else what is acce
 def _choice(*options: str) -> Check:
     def check(v: Any) -> str | None:
         return None if v in options else " | ".join(repr(o) for o in options)
+
     return check
 
 
@@ -38,11 +41,15 @@ def _num(lo: float = -math.inf, hi: float = math.inf, integer: bool = False) -> 
     def check(v: Any) -> str | None:
         kind = "an integer" if integer else "a number"
         ok_type = isinstance(v, int) if integer else isinstance(v, (int, float))
-        if isinstance(v, bool) or not ok_type or not (lo <= v <= hi) or (
-            isinstance(v, float) and not math.isfinite(v)
+        if (
+            isinstance(v, bool)
+            or not ok_type
+            or not (lo <= v <= hi)
+            or (isinstance(v, float) and not math.isfinite(v))
         ):
             return f"{kind} in [{lo}, {hi}]"
         return None
+
     return check
 
 
@@ -51,7 +58,7 @@ def _str(v: Any) -> str | None:
 
 
 def _opt_str(v: Any) -> str | None:
-    return None if isinstance(v, str) else "a string (\"\" for none)"
+    return None if isinstance(v, str) else 'a string ("" for none)'
 
 
 def _bool(v: Any) -> str | None:
@@ -64,16 +71,26 @@ def _str_list(v: Any) -> str | None:
 
 
 def _units(v: Any) -> str | None:
-    accepted = ("a list of tables {unit = int, azimuth_deg = number, elevation_deg = number, "
-                "rotation_deg = number (optional)}")
+    accepted = (
+        "a list of tables {unit = int, azimuth_deg = number, elevation_deg = number, "
+        "rotation_deg = number (optional)}"
+    )
     if not isinstance(v, list):
         return accepted
     for u in v:
-        if not isinstance(u, dict) or set(u) - {"unit", "azimuth_deg", "elevation_deg",
-                                                  "rotation_deg", "weight"}:
+        if not isinstance(u, dict) or set(u) - {
+            "unit",
+            "azimuth_deg",
+            "elevation_deg",
+            "rotation_deg",
+            "weight",
+        }:
             return accepted
-        if _num(0, 15, integer=True)(u.get("unit")) or _num(-360, 360)(u.get("azimuth_deg")) \
-                or _num(-90, 90)(u.get("elevation_deg")):
+        if (
+            _num(0, 15, integer=True)(u.get("unit"))
+            or _num(-360, 360)(u.get("azimuth_deg"))
+            or _num(-90, 90)(u.get("elevation_deg"))
+        ):
             return accepted
     return None
 
@@ -92,12 +109,24 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "state_dir": Key("/var/lib/skynav", _str, "writable directory for the map and numba cache"),
     },
     "site": {
-        "latitude_deg": Key(float("nan"), lambda v: None if isinstance(v, (int, float)) and (
-            math.isnan(v) or -90 <= v <= 90) else "a latitude in [-90, 90] (nan: from GNSS)",
-            "fallback latitude when no GNSS fix is available"),
-        "longitude_deg": Key(float("nan"), lambda v: None if isinstance(v, (int, float)) and (
-            math.isnan(v) or -180 <= v <= 360) else "a longitude in [-180, 360] (nan: from GNSS)",
-            "fallback longitude when no GNSS fix is available"),
+        "latitude_deg": Key(
+            float("nan"),
+            lambda v: (
+                None
+                if isinstance(v, (int, float)) and (math.isnan(v) or -90 <= v <= 90)
+                else "a latitude in [-90, 90] (nan: from GNSS)"
+            ),
+            "fallback latitude when no GNSS fix is available",
+        ),
+        "longitude_deg": Key(
+            float("nan"),
+            lambda v: (
+                None
+                if isinstance(v, (int, float)) and (math.isnan(v) or -180 <= v <= 360)
+                else "a longitude in [-180, 360] (nan: from GNSS)"
+            ),
+            "fallback longitude when no GNSS fix is available",
+        ),
     },
     "skylight": {
         "source": Key("serial", _choice("serial", "simulated", "none"), "where readings come from"),
@@ -108,32 +137,47 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "min_dop": Key(0.05, _num(0, 1), "units with a lower degree of polarization are ignored"),
         "min_sun_altitude_deg": Key(0.0, _num(-10, 45), "below this the sun is treated as set"),
         "max_sun_altitude_deg": Key(85.0, _num(45, 90), "above this the heading is singular"),
-        "units": Key([{"unit": 0, "azimuth_deg": 0.0, "elevation_deg": 90.0}], _units,
-                     "mounting of each unit in the body frame (FRD); elevation 90 = zenith"),
+        "units": Key(
+            [{"unit": 0, "azimuth_deg": 0.0, "elevation_deg": 90.0}],
+            _units,
+            "mounting of each unit in the body frame (FRD); elevation 90 = zenith",
+        ),
     },
     "camera": {
-        "source": Key("depthai", _choice("depthai", "opencv", "recorded", "simulated", "none"),
-                      "camera driver"),
+        "source": Key(
+            "depthai",
+            _choice("depthai", "opencv", "recorded", "simulated", "none"),
+            "camera driver",
+        ),
         "device": Key("", _opt_str, "OpenCV device index/path, or recording folder/video"),
         "width": Key(640, _num(16, 4096, integer=True), "capture width (px)"),
         "height": Key(400, _num(16, 4096, integer=True), "capture height (px)"),
         "fps": Key(10.0, _num(0.5, 120), "frame rate the core steps at (Hz)"),
     },
     "attitude": {
-        "source": Key("autopilot", _choice("autopilot", "imu", "simulated", "none"),
-                      "roll/pitch/yaw-rate source for tilt compensation and propagation"),
+        "source": Key(
+            "autopilot",
+            _choice("autopilot", "imu", "simulated", "none"),
+            "roll/pitch/yaw-rate source for tilt compensation and propagation",
+        ),
         "i2c_bus": Key(1, _num(0, 32, integer=True), "I2C bus number for source = imu"),
         "i2c_address": Key(0x68, _num(0x08, 0x77, integer=True), "IMU I2C address"),
     },
     "mavlink": {
         "enabled": Key(True, _bool, "talk to an autopilot"),
-        "url": Key("udpout:127.0.0.1:14550", _str,
-                   "udpin:HOST:PORT | udpout:HOST:PORT | serial:DEVICE:BAUD"),
+        "url": Key(
+            "udpout:127.0.0.1:14550",
+            _str,
+            "udpin:HOST:PORT | udpout:HOST:PORT | serial:DEVICE:BAUD",
+        ),
         "profile": Key("px4", _choice("px4", "ardupilot"), "ODOMETRY frame conventions"),
-        "message": Key("odometry", _choice("odometry", "vision_position_estimate"),
-                       "which message carries the heading"),
+        "message": Key(
+            "odometry",
+            _choice("odometry", "vision_position_estimate"),
+            "which message carries the heading",
+        ),
         "system_id": Key(1, _num(1, 255, integer=True), "the autopilot's system id"),
-        "signing_key": Key("", _opt_str, "file with the MAVLink 2 signing key (\"\": unsigned)"),
+        "signing_key": Key("", _opt_str, 'file with the MAVLink 2 signing key ("": unsigned)'),
         "allow_unsigned": Key(True, _bool, "accept unsigned messages when signing"),
         "link_timeout_s": Key(3.0, _num(0.5, 60), "no autopilot heartbeat for this long = lost"),
     },
@@ -146,8 +190,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
     },
     "publisher": {
         "rate_hz": Key(50.0, _num(1, 400), "fixed output rate (Hz)"),
-        "max_propagation_s": Key(2.0, _num(0, 60),
-                                 "how long the gyro may carry the heading without a sky fix"),
+        "max_propagation_s": Key(
+            2.0, _num(0, 60), "how long the gyro may carry the heading without a sky fix"
+        ),
     },
     "map": {
         "path": Key("map.sqlite", _str, "map file (relative to state_dir)"),
@@ -161,7 +206,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
 
 @dataclass(frozen=True)
 class Config:
-    """The effective configuration: ``sections[section][key]`` plus the validated model parameters."""
+    """The effective configuration: ``sections[section][key]`` and the validated model."""
 
     sections: dict[str, dict[str, Any]]
     model: NavParams
@@ -176,7 +221,7 @@ def defaults() -> dict[str, dict[str, Any]]:
 
 
 def from_dict(data: dict[str, Any], source: str = "<dict>") -> Config:
-    """Validate ``data`` (parsed TOML) against the schema; raise ConfigError on the first problem."""
+    """Validate ``data`` (parsed TOML); raise ConfigError on the first problem."""
     sections = defaults()
     model_fields = {f.name for f in fields(NavParams)}
     for section, values in data.items():
@@ -185,30 +230,36 @@ def from_dict(data: dict[str, Any], source: str = "<dict>") -> Config:
                 raise ConfigError(f"{source}: [model] must be a table")
             continue
         if section not in SCHEMA:
-            raise ConfigError(f"{source}: unknown section [{section}]; known: "
-                              + ", ".join(sorted([*SCHEMA, "model"])))
+            raise ConfigError(
+                f"{source}: unknown section [{section}]; known: "
+                + ", ".join(sorted([*SCHEMA, "model"]))
+            )
         if not isinstance(values, dict):
             raise ConfigError(f"{source}: [{section}] must be a table")
         for key, value in values.items():
             spec = SCHEMA[section].get(key)
             if spec is None:
-                raise ConfigError(f"{source}: unknown key {section}.{key}; known: "
-                                  + ", ".join(SCHEMA[section]))
+                raise ConfigError(
+                    f"{source}: unknown key {section}.{key}; known: " + ", ".join(SCHEMA[section])
+                )
             problem = spec.check(value)
             if problem is not None:
-                raise ConfigError(f"{source}: {section}.{key} = {value!r} is invalid; "
-                                  f"accepted: {problem}")
+                raise ConfigError(
+                    f"{source}: {section}.{key} = {value!r} is invalid; accepted: {problem}"
+                )
             sections[section][key] = value
     model_values = data.get("model", {})
     for key in model_values:
         if key not in model_fields:
-            raise ConfigError(f"{source}: unknown key model.{key}; known: "
-                              + ", ".join(sorted(model_fields)))
+            raise ConfigError(
+                f"{source}: unknown key model.{key}; known: " + ", ".join(sorted(model_fields))
+            )
     try:
         model = NavParams(**model_values)
     except ParameterError as e:
-        raise ConfigError(f"{source}: model.{e.name} = {e.value!r} is invalid; "
-                          f"accepted: {e.accepted}") from None
+        raise ConfigError(
+            f"{source}: model.{e.name} = {e.value!r} is invalid; accepted: {e.accepted}"
+        ) from None
     return Config(sections=sections, model=model, source=source)
 
 
@@ -254,8 +305,13 @@ def _toml_value(v: Any) -> str:
         return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
     if isinstance(v, list):
         if all(isinstance(x, dict) for x in v) and v:
-            return "[\n" + ",\n".join("  { " + ", ".join(f"{k} = {_toml_value(x)}"
-                                                         for k, x in d.items()) + " }"
-                                      for d in v) + ",\n]"
+            return (
+                "[\n"
+                + ",\n".join(
+                    "  { " + ", ".join(f"{k} = {_toml_value(x)}" for k, x in d.items()) + " }"
+                    for d in v
+                )
+                + ",\n]"
+            )
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
     raise TypeError(type(v))

@@ -71,7 +71,8 @@ class MapNode:
 
 @dataclass(frozen=True, slots=True)
 class MapEdge:
-    """A link between two nodes: displacement (NED metres) and absolute bearing from ``src`` to ``dst``
+    """A link between two nodes: displacement (NED metres) and absolute bearing from ``src`` to
+    ``dst``
     (radians clockwise from north)."""
 
     src: int

@@ -1,19 +1,32 @@
 """systemd service notifications (``sd_notify``) and a liveness-gated watchdog.
 
-Why a hand-written client: the protocol is one datagram of newline-separated ``KEY=VALUE`` lines sent
-to the ``AF_UNIX`` ``SOCK_DGRAM`` socket named by ``$NOTIFY_SOCKET`` (a file-system path, or a name in
-the abstract namespace when it starts with ``@``). That is a few lines of the standard library. The PyPI
-``sdnotify`` package is unmaintained, and systemd's own Python bindings (``systemd-python``) need the
-libsystemd headers and a C compiler on the rover; neither is worth a dependency.
+Why a hand-written client: the protocol is one datagram of newline-separated ``KEY=VALUE``
+lines sent to the ``AF_UNIX`` ``SOCK_DGRAM`` socket named by ``$NOTIFY_SOCKET`` (a file-system
+path, or a name in the abstract namespace when it starts with ``@``). That is a few lines of the
+standard library. The PyPI ``sdnotify`` package is unmaintained, and systemd's own Python bindings
+(``systemd-python``) need the libsystemd headers and a C compiler on the rover; neither is worth
+a dependency.
 
 When the process was not started by systemd (no ``$NOTIFY_SOCKET``), every call is a no-op, so the
 daemon runs unchanged from a shell, in tests and in replays.
 
-:class:`Watchdog` sends ``WATCHDOG=1`` at half of systemd's watchdog interval, but only while every
-registered liveness check is fresh: the event loop calls ``beat("loop")``, the core-step thread calls
-``beat("core")``, and if either stops, the pings stop and systemd restarts the service after
-``WatchdogSec``. A watchdog that pinged from its own thread regardless would only prove that *that* thread
-is alive.
+:class:`Watchdog` sends ``WATCHDOG=1`` at half of systemd's watchdog interval, but only while
+every registered liveness check is fresh: the event loop calls ``beat("loop")``, the core-step
+thread calls ``beat("core")``, and if either stops, the pings stop and systemd restarts the service
+after ``WatchdogSec``. A watchdog that pinged from its own thread regardless would only prove that
+*that* thread is alive.
+
+Use::
+
+    notifier = Notifier.from_env()
+    watchdog = Watchdog(notifier)
+    watchdog.register("loop", max_age_s=1.0)   # beat("loop") from a 1 Hz (or faster) loop task
+    watchdog.register("core", max_age_s=2.0)   # beat("core") after each core step
+    ...                                        # open devices, compile the core
+    notifier.ready("mode: nominal")
+    watchdog.start()                           # systemd arms its watchdog at READY=1
+    ...
+    notifier.stopping(); watchdog.stop()
 
 Times are seconds of the monotonic clock (``time.monotonic``) unless a name says otherwise.
 """
@@ -32,8 +45,8 @@ __all__ = ["Notifier", "Watchdog"]
 
 log = logging.getLogger(__name__)
 
-# systemd reads the datagram with a bounded buffer; a status line longer than this is truncated by us
-# rather than dropped by the manager.
+# systemd reads the datagram with a bounded buffer; a status line longer than this is truncated
+# by us rather than dropped by the manager.
 _MAX_STATUS_CHARS = 1024
 # A blocked notification socket (manager busy, receive queue full) must not stall the caller, which
 # may be the event loop; after this long the message is dropped and logged.
@@ -57,9 +70,9 @@ def _socket_address(name: str) -> str | None:
 def _watchdog_interval_from_env(environ: Mapping[str, str], pid: int) -> float | None:
     """The watchdog interval (s) from ``$WATCHDOG_USEC``/``$WATCHDOG_PID``, None when not for us.
 
-    Follows ``sd_watchdog_enabled(3)``: ``WATCHDOG_USEC`` is a positive integer of microseconds, and
-    when ``WATCHDOG_PID`` is set the watchdog applies to that process only (a child that inherited the
-    environment must not ping on its parent's behalf).
+    Follows ``sd_watchdog_enabled(3)``: ``WATCHDOG_USEC`` is a positive integer of microseconds,
+    and when ``WATCHDOG_PID`` is set the watchdog applies to that process only (a child that
+    inherited the environment must not ping on its parent's behalf).
     """
     usec_text = environ.get("WATCHDOG_USEC")
     if not usec_text:
@@ -92,7 +105,7 @@ class Notifier:
     Parameters
     ----------
     socket_name:
-        ``$NOTIFY_SOCKET``: an absolute path or ``@abstract-name``; None or "" disables the notifier.
+        ``$NOTIFY_SOCKET``: an absolute path or ``@abstract-name``; None or "" disables it.
     watchdog_interval_s:
         systemd's watchdog interval (s), None when the manager expects no keep-alive pings.
     """
@@ -133,7 +146,7 @@ class Notifier:
         return self._watchdog_interval_s
 
     def notify(self, *assignments: str) -> bool:
-        """Send ``KEY=VALUE`` assignments as one datagram; True when it was sent (False: no-op/failed)."""
+        """Send ``KEY=VALUE`` assignments as one datagram; True when sent, False if off/failed."""
         if self._address is None:
             return False
         payload = "\n".join(assignments).encode("utf-8", errors="replace")
@@ -198,11 +211,11 @@ class _Check:
 class Watchdog:
     """Keep-alive pings gated on liveness checks.
 
-    Register one check per part that must stay alive, with the longest acceptable silence (s); each
-    part calls :meth:`beat` from its own thread. :meth:`tick` pings ``WATCHDOG=1`` when every check is
-    fresh, and :meth:`start` runs :meth:`tick` every ``interval_s / 2`` on a daemon thread. A stale
-    check is logged once (naming it and its age) and again only after it recovered and went stale anew.
-    With no check registered, nothing contradicts liveness and the pings flow.
+    Register one check per part that must stay alive, with the longest acceptable silence (s);
+    each part calls :meth:`beat` from its own thread. :meth:`tick` pings ``WATCHDOG=1`` when every
+    check is fresh, and :meth:`start` runs :meth:`tick` every ``interval_s / 2`` on a daemon
+    thread. A stale check is logged once (naming it and its age), and again only after it recovered
+    and went stale anew. With no check registered, nothing contradicts liveness: the pings flow.
 
     All methods are thread-safe.
 
@@ -211,8 +224,8 @@ class Watchdog:
     notifier:
         Where the pings go.
     interval_s:
-        systemd's watchdog interval (s); default ``notifier.watchdog_interval_s()``. None: no pings are
-        expected, :meth:`start` does not start a thread (beats remain cheap no-ops in effect).
+        systemd's watchdog interval (s); default ``notifier.watchdog_interval_s()``. None: no
+        pings are expected and :meth:`start` starts no thread (beats are then merely recorded).
     clock:
         Monotonic time source (s); injectable for tests.
     """
@@ -232,11 +245,11 @@ class Watchdog:
 
     @property
     def ping_period_s(self) -> float | None:
-        """Time between pings (s): half of systemd's interval, as ``sd_watchdog_enabled(3)`` advises."""
+        """Time between pings (s): half of systemd's interval (``sd_watchdog_enabled(3)``)."""
         return None if self._interval_s is None else self._interval_s / 2
 
     def register(self, name: str, max_age_s: float) -> None:
-        """Add (or re-arm) a check; it counts as fresh for ``max_age_s`` from now (start-up grace)."""
+        """Add (or re-arm) a check; it counts as fresh for ``max_age_s`` from now (start grace)."""
         if not max_age_s > 0:
             raise ValueError(f"max_age_s must be > 0, got {max_age_s!r}")
         with self._lock:

@@ -1,7 +1,9 @@
 """Typed, timestamped samples that drivers hand to the daemon.
 
-Every sample carries ``t_mono``: the host's monotonic clock (``time.monotonic()``, seconds) at which the
-measurement was taken, already mapped from the device's own clock where the device has one. Angles are in
+Every sample carries ``t_mono``: the host's monotonic clock (``time.monotonic()``, seconds) at
+which the
+measurement was taken, already mapped from the device's own clock where the device has one. Angles
+are in
 radians; the body frame is Front-Right-Down (FRD); headings are clockwise from true north.
 """
 
@@ -16,8 +18,10 @@ import numpy as np
 class PolarizationSample:
     """One reading of one polarization unit.
 
-    ``aop_rad`` is the angle of polarization in the unit's own analyser frame (radians, (-pi/2, pi/2]);
-    ``dop`` the degree of polarization (0..1, may exceed 1 for an uncalibrated unit). ``raw`` holds the
+    ``aop_rad`` is the angle of polarization in the unit's own analyser frame (radians, (-pi/2,
+    pi/2]);
+    ``dop`` the degree of polarization (0..1, may exceed 1 for an uncalibrated unit). ``raw`` holds
+    the
     four analyser intensities (I0, I45, I90, I135, counts) for raw units, else None.
     """
 

@@ -1,8 +1,10 @@
 """A simulated rover: a route with loops through the textured world under a Rayleigh sky.
 
 Everything is seeded and reproducible. Each step gives the ground truth (pose, speed, UTC time), the
-camera image rendered for the true pose, and the raw four-channel readings of every polarization unit
-computed from the real sun position for the simulated time and place, with a noise model (per-channel
+camera image rendered for the true pose, and the raw four-channel readings of every polarization
+unit
+computed from the real sun position for the simulated time and place, with a noise model
+(per-channel
 gain, dark offset and Gaussian noise, cloud episodes that lower the degree of polarization).
 
 Frames: x north, y east (metres); heading clockwise from true north (radians); body FRD.
@@ -15,7 +17,6 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
-
 from skynav.core.angles import body_to_nav
 from skynav.core.skylight import rayleigh_channels, ring_mount, zenith_mount
 from skynav.core.sun import sun_position, sun_vector_ned
@@ -38,7 +39,7 @@ class SkyNoise:
 
 @dataclass(frozen=True)
 class CloudEpisode:
-    """Between ``t0_s`` and ``t1_s`` the sky's DoP is multiplied by ``dop_factor`` (canopy, cloud)."""
+    """Between ``t0_s`` and ``t1_s`` the sky's DoP is scaled by ``dop_factor`` (canopy, cloud)."""
 
     t0_s: float
     t1_s: float
@@ -56,6 +57,7 @@ class SimConfig:
     latitude_deg: float = 39.258648
     longitude_deg: float = 8.440184
     tilt_amplitude_deg: float = 4.0  # terrain roll/pitch amplitude
+    lap_offset_m: float = 0.3  # lateral offset of each lap from the previous one
     camera: Camera = field(default_factory=lambda: Camera(width=64, height=32))
     noise: SkyNoise = field(default_factory=SkyNoise)
     clouds: tuple[CloudEpisode, ...] = ()
@@ -64,6 +66,22 @@ class SimConfig:
     ring_azimuths_deg: tuple[float, ...] = (0.0, 90.0, 180.0, 270.0)
     ring_elevation_deg: float = 45.0
     zenith_unit: bool = True
+
+
+@dataclass(frozen=True)
+class Truth:
+    """The true state: simulated time (s), UTC (Unix s), position (m), attitude (rad), yaw rate
+    (rad/s, positive clockwise seen from above), forward speed (m/s)."""
+
+    t_s: float
+    unix_time_s: float
+    x_m: float
+    y_m: float
+    heading_rad: float
+    roll_rad: float
+    pitch_rad: float
+    yaw_rate_rps: float
+    speed_mps: float
 
 
 @dataclass(frozen=True)
@@ -90,12 +108,15 @@ class RoverSim:
         self.cfg = cfg
         half = cfg.side_m / 2.0
         lane = 3.0
-        clear = [(-half - lane, -half - lane, half + lane, -half + lane),
-                 (-half - lane, half - lane, half + lane, half + lane),
-                 (-half - lane, -half - lane, -half + lane, half + lane),
-                 (half - lane, -half - lane, half + lane, half + lane)]
-        self.world = World.random_city(cfg.seed, extent_m=half + 25.0, n_blocks=40,
-                                       keep_clear=clear)
+        clear = [
+            (-half - lane, -half - lane, half + lane, -half + lane),
+            (-half - lane, half - lane, half + lane, half + lane),
+            (-half - lane, -half - lane, -half + lane, half + lane),
+            (half - lane, -half - lane, half + lane, half + lane),
+        ]
+        self.world = World.random_city(
+            cfg.seed, extent_m=half + 25.0, n_blocks=40, keep_clear=clear
+        )
         rng = np.random.default_rng(cfg.seed + 1000)
         mounts = []
         if cfg.zenith_unit:
@@ -120,6 +141,7 @@ class RoverSim:
         arc of radius 2 m so the heading changes smoothly)."""
         side = self.cfg.side_m
         perimeter = 4 * side
+        lap = int(s // perimeter)
         s = s % perimeter
         i = int(s // side)
         u = s - i * side
@@ -139,36 +161,71 @@ class RoverSim:
             w = 0.5 + u / (2 * r)
             dpsi = math.remainder(psi - psi0, 2 * math.pi)
             psi = psi0 + w * dpsi
+        # each lap runs a little to the side of the last, so revisits are similar, not identical
+        off = self.cfg.lap_offset_m * lap
+        p = p + off * np.array([-math.sin(psi), math.cos(psi)])
         return float(p[0]), float(p[1]), psi % (2 * math.pi)
 
     def n_steps(self) -> int:
         c = self.cfg
         return int(c.laps * 4 * c.side_m / c.speed_mps * c.rate_hz)
 
-    def steps(self) -> Iterator[SimStep]:
+    @property
+    def duration_s(self) -> float:
         c = self.cfg
-        dt = 1.0 / c.rate_hz
-        lap_len = 4 * c.side_m
-        prev_psi: float | None = None
-        for n in range(self.n_steps()):
-            t = n * dt
-            s = c.speed_mps * t
-            x, y, psi = self._pose_at(s)
-            roll = math.radians(c.tilt_amplitude_deg) * math.sin(0.31 * s)
-            pitch = math.radians(c.tilt_amplitude_deg) * math.sin(0.23 * s + 1.0)
-            yaw_rate = 0.0 if prev_psi is None else math.remainder(psi - prev_psi, 2 * math.pi) / dt
-            prev_psi = psi
-            lap = int(s // lap_len)
-            lighting = c.lighting_per_lap[min(lap, len(c.lighting_per_lap) - 1)]
-            image = render(self.world, c.camera, x, y, psi, lighting)
-            unix = c.start_unix_s + t
-            az, alt = sun_position(unix, c.latitude_deg, c.longitude_deg)
-            channels = self._sky_channels(unix, az, alt, roll, pitch, psi, t)
-            yield SimStep(t, unix, x, y, psi, roll, pitch, yaw_rate, c.speed_mps, image, channels,
-                          az, alt)
+        return c.laps * 4 * c.side_m / c.speed_mps
 
-    def _sky_channels(self, unix: float, az: float, alt: float, roll: float, pitch: float,
-                      psi: float, t: float) -> np.ndarray:
+    def truth(self, t: float) -> Truth:
+        """The true vehicle state at simulated time t (s from the start)."""
+        c = self.cfg
+        s = c.speed_mps * t
+        x, y, psi = self._pose_at(s)
+        _, _, psi_next = self._pose_at(s + c.speed_mps * 0.01)
+        yaw_rate = math.remainder(psi_next - psi, 2 * math.pi) / 0.01
+        roll = math.radians(c.tilt_amplitude_deg) * math.sin(0.31 * s)
+        pitch = math.radians(c.tilt_amplitude_deg) * math.sin(0.23 * s + 1.0)
+        return Truth(t, c.start_unix_s + t, x, y, psi, roll, pitch, yaw_rate, c.speed_mps)
+
+    def image(self, truth: Truth) -> np.ndarray:
+        """The camera image for a true state (the lighting changes per lap)."""
+        c = self.cfg
+        lap = int(c.speed_mps * truth.t_s // (4 * c.side_m))
+        lighting = c.lighting_per_lap[min(lap, len(c.lighting_per_lap) - 1)]
+        return render(self.world, c.camera, truth.x_m, truth.y_m, truth.heading_rad, lighting)
+
+    def sky(self, truth: Truth) -> tuple[np.ndarray, float, float]:
+        """Raw channels (K, 4) of every unit for a true state, and the sun (azimuth, altitude)."""
+        c = self.cfg
+        az, alt = sun_position(truth.unix_time_s, c.latitude_deg, c.longitude_deg)
+        ch = self._sky_channels(
+            az, alt, truth.roll_rad, truth.pitch_rad, truth.heading_rad, truth.t_s
+        )
+        return ch, az, alt
+
+    def steps(self) -> Iterator[SimStep]:
+        dt = 1.0 / self.cfg.rate_hz
+        for n in range(self.n_steps()):
+            tr = self.truth(n * dt)
+            channels, az, alt = self.sky(tr)
+            yield SimStep(
+                tr.t_s,
+                tr.unix_time_s,
+                tr.x_m,
+                tr.y_m,
+                tr.heading_rad,
+                tr.roll_rad,
+                tr.pitch_rad,
+                tr.yaw_rate_rps,
+                tr.speed_mps,
+                self.image(tr),
+                channels,
+                az,
+                alt,
+            )
+
+    def _sky_channels(
+        self, az: float, alt: float, roll: float, pitch: float, psi: float, t: float
+    ) -> np.ndarray:
         nz = self.cfg.noise
         dop_max = nz.dop_max
         for ep in self.cfg.clouds:
@@ -178,8 +235,15 @@ class RoverSim:
         c_bn = body_to_nav(roll, pitch, psi)
         out = np.empty((self.n_units, 4))
         for k in range(self.n_units):
-            ideal = rayleigh_channels(sun_n, c_bn, self.mount_d[k], self.mount_r1[k],
-                                      self.mount_r2[k], nz.intensity_counts, dop_max)
+            ideal = rayleigh_channels(
+                sun_n,
+                c_bn,
+                self.mount_d[k],
+                self.mount_r1[k],
+                self.mount_r2[k],
+                nz.intensity_counts,
+                dop_max,
+            )
             if alt < 0.0:  # sun set: only the dark offsets and noise remain
                 ideal = np.zeros(4)
             noisy = ideal * self.gains[k] + self.offsets[k]

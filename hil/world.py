@@ -1,13 +1,18 @@
 """A textured 2.5D world and a raycasting camera: real parallax and rotation for the HIL simulator.
 
-The world is a set of vertical wall segments on flat ground, each with its own seeded texture. A pinhole
-camera at height ``camera_height_m`` looks along the vehicle heading; every image column casts one ray,
+The world is a set of vertical wall segments on flat ground, each with its own seeded texture. A
+pinhole
+camera at height ``camera_height_m`` looks along the vehicle heading; every image column casts one
+ray,
 the nearest wall sets the column's wall span (perspective: nearer walls are taller) and its texture
-coordinate (so translation gives parallax, rotation gives a column shift). Sky above and ground below are
-smooth gradients. Written by hand rather than with a 3D engine because it needs nothing but numpy, is
+coordinate (so translation gives parallax, rotation gives a column shift). Sky above and ground
+below are
+smooth gradients. Written by hand rather than with a 3D engine because it needs nothing but numpy,
+is
 deterministic for a seed and renders a 64 x 32 frame in well under a millisecond.
 
-Frames: x north, y east (metres, NED without the vertical); heading psi clockwise from north (radians).
+Frames: x north, y east (metres, NED without the vertical); heading psi clockwise from north
+(radians).
 """
 
 from __future__ import annotations
@@ -29,7 +34,7 @@ class Lighting:
 
 @dataclass
 class World:
-    """Vertical textured walls: ``segments`` (S, 4) as (x0, y0, x1, y1) metres, ``height_m`` each."""
+    """Vertical textured walls: ``segments`` (S, 4) as (x0, y0, x1, y1) metres, with heights."""
 
     segments: np.ndarray
     height_m: np.ndarray
@@ -46,7 +51,8 @@ class World:
     ) -> World:
         """A seeded world of rectangular blocks inside a walled square of side ``2 * extent_m``.
 
-        ``keep_clear`` lists axis-aligned boxes (x0, y0, x1, y1) where no block may stand (the route).
+        ``keep_clear`` lists axis-aligned boxes (x0, y0, x1, y1) where no block may stand (the
+        route).
         """
         rng = np.random.default_rng(seed)
         segs: list[tuple[float, float, float, float]] = []
@@ -99,9 +105,10 @@ class Camera:
         return (self.width / 2.0) / math.tan(self.fov_h_rad / 2.0)
 
 
-def render(world: World, cam: Camera, x: float, y: float, psi: float,
-           lighting: Lighting = Lighting()) -> np.ndarray:
-    """Render the grey image (uint8, height x width) seen from (x, y) metres at heading psi (radians)."""
+def render(
+    world: World, cam: Camera, x: float, y: float, psi: float, lighting: Lighting = Lighting()
+) -> np.ndarray:
+    """Render the grey image (uint8, H x W) seen from (x, y) metres at heading psi (rad)."""
     f = cam.focal_px
     cols = np.arange(cam.width) + 0.5 - cam.width / 2.0
     ray_psi = psi + np.arctan2(cols, f)  # a column right of centre looks clockwise of the heading

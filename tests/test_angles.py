@@ -5,7 +5,6 @@ import math
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
-
 from skynav.core.angles import body_to_nav, wrap_2pi, wrap_pi
 
 

@@ -3,7 +3,6 @@
 import tomllib
 
 import pytest
-
 from skynav import config
 from skynav.config import ConfigError
 
@@ -25,14 +24,23 @@ def test_defaults_round_trip_through_toml() -> None:
 @pytest.mark.parametrize(
     ("data", "needle"),
     [
-        ({"mavlink": {"profile": "apm"}}, "mavlink.profile = 'apm' is invalid; accepted: 'px4' | 'ardupilot'"),
+        (
+            {"mavlink": {"profile": "apm"}},
+            "mavlink.profile = 'apm' is invalid; accepted: 'px4' | 'ardupilot'",
+        ),
         ({"mavlink": {"colour": 1}}, "unknown key mavlink.colour"),
         ({"paint": {}}, "unknown section [paint]"),
         ({"publisher": {"rate_hz": 0}}, "publisher.rate_hz = 0 is invalid"),
         ({"publisher": {"rate_hz": True}}, "publisher.rate_hz = True is invalid"),
         ({"skylight": {"baud": "fast"}}, "skylight.baud = 'fast' is invalid"),
-        ({"skylight": {"units": [{"unit": 99, "azimuth_deg": 0, "elevation_deg": 45}]}}, "skylight.units"),
-        ({"model": {"mode": "magic"}}, "model.mode = 'magic' is invalid; accepted: absolute | baseline"),
+        (
+            {"skylight": {"units": [{"unit": 99, "azimuth_deg": 0, "elevation_deg": 45}]}},
+            "skylight.units",
+        ),
+        (
+            {"model": {"mode": "magic"}},
+            "model.mode = 'magic' is invalid; accepted: absolute | baseline",
+        ),
         ({"model": {"gc_n": 2}}, "model.gc_n = 2 is invalid"),
         ({"model": {"no_such": 1}}, "unknown key model.no_such"),
     ],

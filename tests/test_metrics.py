@@ -4,13 +4,13 @@ import math
 
 import numpy as np
 import pytest
-
 from skynav.replay import metrics as m
 
 
 def test_circular_median_across_the_wrap() -> None:
     a = np.radians([355.0, 358.0, 2.0, 5.0, 180.0])  # one outlier at 180
-    # sorted around 0: -5, -2, 2, 5 (+ outlier): the L1 minimiser lies between -2 and 2; on samples: 358 or 2
+    # sorted around 0: -5, -2, 2, 5 (+ outlier): the L1 minimiser lies between -2 and 2; on
+    # samples: 358 or 2
     med = math.degrees(m.circular_median(a))
     assert min(abs(med - 358.0), abs(med - 2.0)) < 1e-9
 
@@ -58,5 +58,6 @@ def test_ate_hand_case() -> None:
 def test_false_loops_and_heading_errors() -> None:
     assert m.false_loop_fraction(np.array([0.0, 1000.0]), np.array([100.0, 3000.0])) == 0.5
     assert math.isnan(m.false_loop_fraction(np.array([]), np.array([])))
-    np.testing.assert_allclose(m.heading_errors_deg(np.radians([359.0, 10.0]), np.radians([1.0, 350.0])),
-                               [2.0, 20.0])
+    np.testing.assert_allclose(
+        m.heading_errors_deg(np.radians([359.0, 10.0]), np.radians([1.0, 350.0])), [2.0, 20.0]
+    )

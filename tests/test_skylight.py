@@ -10,6 +10,7 @@ from __future__ import annotations
 import csv
 import datetime as dt
 import gzip
+import inspect
 import json
 import math
 from pathlib import Path
@@ -57,6 +58,25 @@ def readings(sun: np.ndarray, C: np.ndarray, d, r1, r2, dop_max: float = 0.8):
     return np.array([o[0] for o in out]), np.array([o[1] for o in out])
 
 
+_SOLVE_PARAMS = list(
+    inspect.signature(getattr(sk.solve_heading, "py_func", sk.solve_heading)).parameters.values()
+)
+
+
+def solve(*args, **kwargs):
+    """sk.solve_heading with every argument spelled out (None priors as NaN).
+
+    Each combination of omitted arguments is a separate numba compilation; filling them all in
+    keeps this file to one, so that a cold run stays fast.
+    """
+    full = list(args)
+    for p in _SOLVE_PARAMS[len(args):]:
+        value = kwargs.pop(p.name, p.default)
+        full.append(math.nan if value is None else value)
+    assert not kwargs, kwargs
+    return sk.solve_heading(*full)
+
+
 def random_pose(rng: np.random.Generator):
     psi = rng.uniform(0.0, 2.0 * math.pi)
     roll, pitch = rng.uniform(-20.0, 20.0, 2) * DEG
@@ -90,7 +110,7 @@ def test_zenith_mount_matches_model_2_1() -> None:
                                [math.cos(phi), -math.sin(phi), 0.0], atol=1e-15)
     # Rotating the unit by rho (counter-clockwise from above) moves its 0 axis to azimuth -rho.
     _, r1r, r2r = sk.zenith_mount(30.0 * DEG)
-    np.testing.assert_allclose(r1r, [math.cos(0.5236), -math.sin(0.5236), 0.0], atol=1e-4)
+    np.testing.assert_allclose(r1r, [0.75**0.5, -0.5, 0.0], atol=1e-15)
     np.testing.assert_allclose(r2r, np.cross(d, r1r), atol=1e-15)  # r2 is r1 turned left
 
 
@@ -217,7 +237,8 @@ def test_tilted_reports_not_ok_when_singular() -> None:
     assert not sk.heading_tilted(0.3, 0.5, math.pi / 2, math.pi / 2, 0.0)[2]
     # Sun at the zenith.
     assert not sk.heading_tilted(0.3, math.pi / 2, 0.2, 0.0, 0.0)[2]
-    # |u3 tan h / R| > 1: strong tilt and a low sun... with a high sun, no heading fits.
+    # Rolled 30 deg, phi = 90 deg, sun 80 deg up: u3 tan h / R = -0.5 tan(80 deg) / cos(30 deg)
+    # = -3.3, so no heading satisfies the constraint.
     a, b, ok = sk.heading_tilted(0.0, 80.0 * DEG, math.pi / 2, 30.0 * DEG, 0.0)
     assert not ok and math.isnan(a) and math.isnan(b)
 
@@ -325,8 +346,8 @@ def test_single_zenith_unit_round_trip_with_prior() -> None:
         az, alt = rng.uniform(0, 2 * math.pi), rng.uniform(5, 75) * DEG
         phis, dops = readings(sun_ned(az, alt), c_bn(roll, pitch, psi), d, r1, r2)
         prior = psi + rng.normal(0.0, 5.0) * DEG
-        out, var, status = sk.solve_heading(az, alt, phis, dops, d, r1, r2, np.ones(1), roll,
-                                            pitch, prior, 5.0 * DEG, 0.01)
+        out, var, status = solve(az, alt, phis, dops, d, r1, r2, np.ones(1), roll,
+                                            pitch, prior, 5.0 * DEG, 0.01, max_sigma=math.pi)
         # Never a valid wrong heading; ambiguous only when the two roots are close together.
         if status == sk.VALID:
             n_valid += 1
@@ -375,21 +396,21 @@ def test_invalid_sun_and_dop_statuses() -> None:
     ones = np.ones(8)
     for alt, expected in ((90.0 * DEG, sk.SUN_NEAR_ZENITH), (-10.0 * DEG, sk.SUN_BELOW_HORIZON)):
         phis, dops = readings(sun_ned(1.0, alt), c_bn(0, 0, psi), d, r1, r2)
-        out, _, status = sk.solve_heading(1.0, alt, phis, dops, d, r1, r2, ones, 0.0, 0.0)
+        out, _, status = solve(1.0, alt, phis, dops, d, r1, r2, ones, 0.0, 0.0)
         assert status == expected and math.isnan(out)
     phis, dops = readings(sun_ned(1.0, 40 * DEG), c_bn(0, 0, psi), d, r1, r2, dop_max=0.04)
     assert max(dops) < 0.05
-    _, _, status = sk.solve_heading(1.0, 40 * DEG, phis, dops, d, r1, r2, ones, 0.0, 0.0,
+    _, _, status = solve(1.0, 40 * DEG, phis, dops, d, r1, r2, ones, 0.0, 0.0,
                                     math.nan, math.nan, 0.05)
     assert status == sk.LOW_DOP
     # No usable unit: all disabled by configuration, or no readings at all.
-    _, _, status = sk.solve_heading(1.0, 40 * DEG, phis, dops, d, r1, r2, np.zeros(8), 0.0, 0.0)
+    _, _, status = solve(1.0, 40 * DEG, phis, dops, d, r1, r2, np.zeros(8), 0.0, 0.0)
     assert status == sk.NO_UNITS
-    _, _, status = sk.solve_heading(1.0, 40 * DEG, np.full(8, math.nan), dops, d, r1, r2, ones,
+    _, _, status = solve(1.0, 40 * DEG, np.full(8, math.nan), dops, d, r1, r2, ones,
                                     0.0, 0.0)
     assert status == sk.NO_UNITS
     empty = np.zeros((0, 3))
-    _, _, status = sk.solve_heading(1.0, 40 * DEG, np.zeros(0), np.zeros(0), empty, empty, empty,
+    _, _, status = solve(1.0, 40 * DEG, np.zeros(0), np.zeros(0), empty, empty, empty,
                                     np.zeros(0), 0.0, 0.0)
     assert status == sk.NO_UNITS
 
@@ -398,15 +419,29 @@ def test_e_vectors_in_the_scattering_plane_give_high_residual() -> None:
     d, r1, r2 = ring()
     phis, dops = readings(sun_ned(1.0, 40 * DEG), c_bn(0.05, 0.1, 4.0), d, r1, r2)
     turned = 0.5 * np.angle(np.exp(2j * (phis + math.pi / 2)))  # every E-vector rotated 90 deg
-    _, _, status = sk.solve_heading(1.0, 40 * DEG, turned, dops, d, r1, r2, np.ones(8), 0.05, 0.1)
+    _, _, status = solve(1.0, 40 * DEG, turned, dops, d, r1, r2, np.ones(8), 0.05, 0.1)
     assert status == sk.HIGH_RESIDUAL
+
+
+def test_weakly_determined_heading_is_singular() -> None:
+    # Sun 84.5 deg up: a clean ring still fits exactly, but the heading's standard deviation
+    # (set by the DoP floor) is large; beyond max_sigma the sample must not pass as valid.
+    d, r1, r2 = ring()
+    az, alt, psi = 2.0, 84.5 * DEG, 1.0
+    phis, dops = readings(sun_ned(az, alt), c_bn(0, 0, psi), d, r1, r2)
+    args = (az, alt, phis, dops, d, r1, r2, np.ones(8), 0.0, 0.0)
+    out, var, status = solve(*args, max_sigma=math.pi)
+    assert status == sk.VALID and ang_err_deg(out, psi) < 1e-6
+    sd = math.sqrt(var)
+    assert solve(*args, max_sigma=0.5 * sd)[2] == sk.SINGULAR
+    assert solve(*args, max_sigma=2.0 * sd)[2] == sk.VALID
 
 
 def test_flat_cost_is_singular() -> None:
     # Rolled 90 deg, a zenith unit reading phi = 90 deg sees a vertical E-vector: e . s does not
     # depend on the heading.
     d, r1, r2 = _zenith_unit()
-    _, _, status = sk.solve_heading(0.3, 30 * DEG, np.array([math.pi / 2]), np.array([0.5]), d,
+    _, _, status = solve(0.3, 30 * DEG, np.array([math.pi / 2]), np.array([0.5]), d,
                                     r1, r2, np.ones(1), math.pi / 2, 0.0, 0.0, 0.1)
     assert status == sk.SINGULAR
 
@@ -414,9 +449,9 @@ def test_flat_cost_is_singular() -> None:
 def test_mismatched_shapes_raise() -> None:
     d, r1, r2 = ring()
     with pytest.raises(ParameterError):
-        sk.solve_heading(1.0, 0.5, np.zeros(8), np.zeros(7), d, r1, r2, np.ones(8), 0.0, 0.0)
+        solve(1.0, 0.5, np.zeros(8), np.zeros(7), d, r1, r2, np.ones(8), 0.0, 0.0)
     with pytest.raises(ParameterError):
-        sk.solve_heading(1.0, 0.5, np.zeros(8), np.zeros(8), d, r1 * 0 + d, r2, np.ones(8), 0.0,
+        solve(1.0, 0.5, np.zeros(8), np.zeros(8), d, r1 * 0 + d, r2, np.ones(8), 0.0,
                          0.0)
 
 
@@ -426,12 +461,12 @@ def test_variance_grows_with_noise_and_falling_dop() -> None:
     psi, roll, pitch, az, alt = 1.2, 0.05, -0.03, 2.0, 35 * DEG
     phis, dops = readings(sun_ned(az, alt), c_bn(roll, pitch, psi), d, r1, r2)
     args = (d, r1, r2, np.ones(8), roll, pitch)
-    _, var_clean, st = sk.solve_heading(az, alt, phis, dops, *args)
+    _, var_clean, st = solve(az, alt, phis, dops, *args)
     assert st == sk.VALID
     noisy = phis + rng.normal(0.0, 5.0 * DEG, 8)
-    _, var_noisy, st = sk.solve_heading(az, alt, noisy, dops, *args)
+    _, var_noisy, st = solve(az, alt, noisy, dops, *args)
     assert st == sk.VALID and var_noisy > 2.0 * var_clean
-    _, var_dim, st = sk.solve_heading(az, alt, phis, 0.4 * dops, *args, min_dop=0.01)
+    _, var_dim, st = solve(az, alt, phis, 0.4 * dops, *args, min_dop=0.01)
     assert st == sk.VALID and var_dim == pytest.approx(var_clean / 0.4**2, rel=1e-9)
 
 
@@ -445,7 +480,7 @@ def test_variance_matches_monte_carlo_spread() -> None:
     errs, sds = [], []
     for _ in range(400):
         noisy = phis + rng.normal(0.0, sigma, 8)
-        out, var, st = sk.solve_heading(az, alt, noisy, dops, d, r1, r2, np.ones(8), 0.0, 0.0,
+        out, var, st = solve(az, alt, noisy, dops, d, r1, r2, np.ones(8), 0.0, 0.0,
                                         phi_sigma=1e-6)
         assert st == sk.VALID
         errs.append(math.radians(ang_err_deg(out, psi)) * np.sign(math.sin(out - psi)))

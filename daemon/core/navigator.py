@@ -3,14 +3,18 @@
     heading sample -> template match or create (4) -> speeds (4.7-4.8) -> head-direction CAN (3.1)
     -> grid-cell CAN (3.2) -> node match / create / close loop (5.4) -> relax (5.5)
 
-The navigator owns the four parts (templates, head-direction cells, grid cells, topological map) and is
-the only place that knows how they meet; each part stays usable and testable on its own (the split of
+The navigator owns the four parts (templates, head-direction cells, grid cells, topological map)
+and is
+the only place that knows how they meet; each part stays usable and testable on its own (the split
+of
 OpenRatSLAM). ``mode = "absolute"`` is the paper's model: the skylight heading selects template
 candidates and their offset, is injected into the head-direction network, and drives odometry.
-``mode = "baseline"`` is NeuroSLAM's: relative heading from the image offset search, full-shift template
+``mode = "baseline"`` is NeuroSLAM's: relative heading from the image offset search, full-shift
+template
 matching, no absolute heading at all (the initial heading is given once at reset).
 
-Pure computation: no I/O, no clocks. Stage timings are measured only when the caller passes a ``timer``
+Pure computation: no I/O, no clocks. Stage timings are measured only when the caller passes a
+``timer``
 (a callable returning seconds, e.g. ``time.perf_counter``), so the core itself never reads a clock.
 Frames: positions NED metres from the map origin, heading clockwise from true north in [0, 2*pi).
 """
@@ -51,7 +55,8 @@ class FrameInput:
     image: grey camera image (H x W, any size: it is downsampled to the template size), or None.
     dt_s: time since the previous step (s, >= 0).
     heading: the skylight heading for this frame.
-    speed_mps: external forward speed (wheel odometry, GNSS ground speed); None -> visual speed (4.7).
+    speed_mps: external forward speed (wheel odometry, GNSS ground speed); None -> visual speed
+    (4.7).
     climb_mps: external vertical speed (up positive); None -> visual vertical speed (4.8).
     t_s: a timestamp stored with new nodes (any monotonic time base).
     """
@@ -69,7 +74,8 @@ class StepOutput:
     """Result of one step. Positions NED metres; heading radians [0, 2*pi); variances rad^2 / m^2.
 
     heading_valid is True only when this frame's heading is backed by a valid skylight measurement
-    (absolute mode); in baseline mode the heading is relative-integrated and never "valid" as absolute.
+    (absolute mode); in baseline mode the heading is relative-integrated and never "valid" as
+    absolute.
     """
 
     x_m: float
@@ -102,19 +108,38 @@ class Navigator:
         self.params = p
         self.templates = TemplateStore(p.template_kind, p.template_width, p.template_height)
         self.hd = HeadDirectionNetwork(
-            n_heading=p.hd_n_heading, n_height=p.hd_n_height, height_cell_m=p.hd_height_cell_m,
-            exc_half=p.hd_exc_half, exc_sigma=p.hd_exc_sigma, inh_half=p.hd_inh_half,
-            inh_sigma=p.hd_inh_sigma, global_inhibition=p.hd_global_inhibition)
+            n_heading=p.hd_n_heading,
+            n_height=p.hd_n_height,
+            height_cell_m=p.hd_height_cell_m,
+            exc_half=p.hd_exc_half,
+            exc_sigma=p.hd_exc_sigma,
+            inh_half=p.hd_inh_half,
+            inh_sigma=p.hd_inh_sigma,
+            global_inhibition=p.hd_global_inhibition,
+        )
         self.gc = GridCellNetwork(
-            n_x=p.gc_n, n_y=p.gc_n, n_z=p.gc_n,
+            n_x=p.gc_n,
+            n_y=p.gc_n,
+            n_z=p.gc_n,
             cell_size_m=(p.gc_cell_size_m, p.gc_cell_size_m, p.gc_cell_size_m),
-            exc_half=p.gc_exc_half, exc_sigma=p.gc_exc_sigma, inh_half=p.gc_inh_half,
-            inh_sigma=p.gc_inh_sigma, global_inhibition=p.gc_global_inhibition)
+            exc_half=p.gc_exc_half,
+            exc_sigma=p.gc_exc_sigma,
+            inh_half=p.gc_inh_half,
+            inh_sigma=p.gc_inh_sigma,
+            global_inhibition=p.gc_global_inhibition,
+        )
         self.map = TopoMap(hd_dims=(p.hd_n_heading, p.hd_n_height), gc_dims=(p.gc_n,) * 3)
         self._map_params = TopoMapParams(
-            mu_v=p.mu_v, mu_g=p.mu_g, mu_h=p.mu_h, mu_psi=p.mu_psi, s_max=p.s_max,
-            gc_scale=p.gc_match_scale_cells, hd_scale=p.hd_match_scale_cells,
-            alpha=p.relax_alpha, relax_iterations=p.relax_iterations)
+            mu_v=p.mu_v,
+            mu_g=p.mu_g,
+            mu_h=p.mu_h,
+            mu_psi=p.mu_psi,
+            s_max=p.s_max,
+            gc_scale=p.gc_match_scale_cells,
+            hd_scale=p.hd_match_scale_cells,
+            alpha=p.relax_alpha,
+            relax_iterations=p.relax_iterations,
+        )
         # Heading gate of the template search: two views overlap by at least half the image (the
         # store's minimum overlap) only when their headings differ by less than half the field of
         # view; the search window widens that by its own half-width.
@@ -140,8 +165,67 @@ class Navigator:
         self._prev_heading = math.nan
         self.map.begin_session(x_m, y_m, z_m)
 
+    def load_map(self, arrays: dict[str, np.ndarray], kind: str) -> None:
+        """Replace the map and templates by a stored map (``MapStore.load`` arrays) and detach the
+        rover from it (:meth:`TopoMap.begin_session`): the next recognised place relocalizes.
+
+        The network cells stored with each template (for view-cell injection) are those of the
+        first node made with it, which is where they were recorded.
+        """
+        p = self.params
+        if kind != p.template_kind and len(arrays["data"]):
+            raise ValueError(
+                f"the map holds {kind!r} templates but the model is configured for "
+                f"{p.template_kind!r} (model.template_kind)"
+            )
+        store = TemplateStore(
+            p.template_kind,
+            p.template_width,
+            p.template_height,
+            capacity=max(1024, len(arrays["data"])),
+        )
+        for row, heading, tag in zip(
+            arrays["data"], arrays["headings"], arrays["tags"], strict=True
+        ):
+            store.add(row, float(heading), int(tag))
+        cells = _Rows(5, capacity=max(1024, len(store)))
+        first_node = {}
+        for i, t in enumerate(arrays["template_id"]):
+            first_node.setdefault(int(t), i)
+        for t in range(len(store)):
+            i = first_node.get(t)
+            row = (
+                np.concatenate([arrays["gc_centre"][i], arrays["hd_centre"][i]])
+                if i is not None
+                else np.zeros(5, np.float32)
+            )
+            cells.append(row)
+        full = {
+            k: arrays[k]
+            for k in (
+                "pos",
+                "template_id",
+                "gc_centre",
+                "hd_centre",
+                "created_t",
+                "edge_src",
+                "edge_dst",
+                "edge_delta",
+                "edge_bearing",
+            )
+        }
+        full.update(
+            current=np.array([-1]),
+            displacement=np.zeros(3),
+            gc_dims=np.array([p.gc_n] * 3),
+            hd_dims=np.array([p.hd_n_heading, p.hd_n_height]),
+        )
+        self.map = TopoMap.from_arrays(full)
+        self.templates = store
+        self._tmpl_cells = cells
+
     def position(self) -> tuple[float, float, float]:
-        """Current position estimate: the current node plus the odometry accumulated since (NED m)."""
+        """Position estimate: the current node plus the odometry accumulated since (NED m)."""
         x, y, z = self.map.pose()
         return float(x), float(y), float(z)
 
@@ -155,7 +239,9 @@ class Navigator:
         t0 = clock()
 
         sky_ok = (
-            p.mode == "absolute" and inp.heading.valid and math.isfinite(inp.heading.heading_rad)
+            p.mode == "absolute"
+            and inp.heading.valid
+            and math.isfinite(inp.heading.heading_rad)
             and inp.heading.variance_rad2 <= math.radians(p.max_heading_sigma_deg) ** 2
         )
         psi_meas = wrap_2pi(inp.heading.heading_rad) if sky_ok else math.nan
@@ -171,9 +257,14 @@ class Navigator:
             profile = scanline_profile(norm)
             query = self.templates.make_template(norm)
             if p.mode == "absolute" and sky_ok:
-                res = self.templates.match_absolute(query, psi_meas, p.k_px_per_rad,
-                                                    p.offset_window_px, self._heading_gate,
-                                                    fallback_rho=p.baseline_shift_px)
+                res = self.templates.match_absolute(
+                    query,
+                    psi_meas,
+                    p.k_px_per_rad,
+                    p.offset_window_px,
+                    self._heading_gate,
+                    fallback_rho=p.baseline_shift_px,
+                )
             else:
                 res = self.templates.match_baseline(query, p.baseline_shift_px)
             best_d, best_c, n_cmp, m_mode = res.distance, res.id, res.n_comparisons, res.mode
@@ -191,8 +282,9 @@ class Navigator:
         if sky_ok and math.isfinite(self._prev_heading):
             dpsi = wrap_pi(psi_meas - self._prev_heading)
         elif profile is not None and self._prev_profile is not None:
-            dpsi, _ = rotation_from_profiles(self._prev_profile, profile, p.baseline_shift_px,
-                                             p.k_px_per_rad)
+            dpsi, _ = rotation_from_profiles(
+                self._prev_profile, profile, p.baseline_shift_px, p.k_px_per_rad
+            )
         else:
             dpsi = 0.0
         s_t = int(round(p.k_px_per_rad * dpsi))
@@ -266,11 +358,24 @@ class Navigator:
         self._heading = heading
         x, y, z = self.position()
         return StepOutput(
-            x_m=x, y_m=y, z_m=z, heading_rad=heading, heading_var_rad2=h_var,
-            heading_valid=bool(sky_ok), heading_source=h_src, speed_mps=speed,
-            speed_source=speed_src, template_id=tmpl_id, template_new=tmpl_new,
-            match_distance=best_d, match_candidate=best_c, match_comparisons=n_cmp,
-            match_mode=m_mode, node_id=node_id, node_event=node_event, node_reversed=rev,
+            x_m=x,
+            y_m=y,
+            z_m=z,
+            heading_rad=heading,
+            heading_var_rad2=h_var,
+            heading_valid=bool(sky_ok),
+            heading_source=h_src,
+            speed_mps=speed,
+            speed_source=speed_src,
+            template_id=tmpl_id,
+            template_new=tmpl_new,
+            match_distance=best_d,
+            match_candidate=best_c,
+            match_comparisons=n_cmp,
+            match_mode=m_mode,
+            node_id=node_id,
+            node_event=node_event,
+            node_reversed=rev,
             stage_s=stage if timer is not None else {},
         )
 

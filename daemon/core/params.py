@@ -1,7 +1,8 @@
 """All parameters of the navigation model in one validated dataclass, with MODEL.md's defaults.
 
 Units: angles in radians unless the name ends in ``_deg``; lengths in metres; speeds in m/s.
-A wrong value raises :class:`~skynav.core.errors.ParameterError` naming the parameter and what it accepts.
+A wrong value raises :class:`~skynav.core.errors.ParameterError` naming the parameter and what it
+accepts.
 """
 
 from __future__ import annotations
@@ -21,7 +22,8 @@ class NavParams:
     """Parameters of :class:`~skynav.core.navigator.Navigator`.
 
     mode: "absolute" (the paper: heading-derived template offset and heading gate, absolute heading
-        injected into the head-direction network) or "baseline" (NeuroSLAM: relative heading from the
+        injected into the head-direction network) or "baseline" (NeuroSLAM: relative heading from
+        the
         image offset search, full-shift template matching).
     """
 
@@ -85,13 +87,33 @@ class NavParams:
         _check_range("camera_fov_deg", self.camera_fov_deg, 1.0, 360.0)
         _check_int("offset_window_px", self.offset_window_px, 0, self.template_width // 2)
         _check_int("baseline_shift_px", self.baseline_shift_px, 0, self.template_width - 1)
-        for name in ("vt_threshold", "k_v", "v_max", "k_z", "vz_max", "hd_height_cell_m",
-                     "gc_cell_size_m", "heading_injection_energy", "view_cell_energy",
-                     "mu_v", "mu_g", "mu_h", "mu_psi", "s_max", "gc_match_scale_cells",
-                     "hd_match_scale_cells"):
+        for name in (
+            "vt_threshold",
+            "k_v",
+            "v_max",
+            "k_z",
+            "vz_max",
+            "hd_height_cell_m",
+            "gc_cell_size_m",
+            "heading_injection_energy",
+            "view_cell_energy",
+            "mu_v",
+            "mu_g",
+            "mu_h",
+            "mu_psi",
+            "s_max",
+            "gc_match_scale_cells",
+            "hd_match_scale_cells",
+        ):
             _check_range(name, getattr(self, name), 0.0, math.inf)
-        for name in ("hd_height_cell_m", "gc_cell_size_m", "vt_threshold", "s_max",
-                     "gc_match_scale_cells", "hd_match_scale_cells"):
+        for name in (
+            "hd_height_cell_m",
+            "gc_cell_size_m",
+            "vt_threshold",
+            "s_max",
+            "gc_match_scale_cells",
+            "hd_match_scale_cells",
+        ):
             if getattr(self, name) <= 0.0:
                 raise ParameterError(name, getattr(self, name), "a number > 0")
         for name in ("hd_n_heading", "hd_n_height", "gc_n"):

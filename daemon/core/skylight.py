@@ -25,6 +25,11 @@ to machine precision (dense grid of the derivative, then safeguarded Newton). Th
 is the polarization-ambiguity partner. Units are weighted by unit_weight * DoP (DoP clipped to 1):
 the AoP noise of a four-analyser unit scales as 1 / DoP, and the linear (not inverse-variance
 DoP^2) weight keeps one unit whose uncalibrated DoP is biased high from dominating the fit.
+
+Quality (solve_heading): the fit is gated on the rms angle between measured and Rayleigh
+E-vectors; the partner minimum is rejected by the data only when the cost gap is significant
+against its own noise, otherwise by the prior, otherwise the sample is AMBIGUOUS; the variance is
+Gauss-Newton with a floor that grows as 1 / DoP.
 """
 
 from __future__ import annotations
@@ -500,6 +505,52 @@ def _misfit_angle_rms(
 
 
 @njit(cache=True, nogil=True)
+def _separation_z(
+    psi_1: float,
+    psi_2: float,
+    cost_1: float,
+    cost_2: float,
+    sun_n: np.ndarray,
+    e_b: np.ndarray,
+    e_perp: np.ndarray,
+    w: np.ndarray,
+    dop_u: np.ndarray,
+    roll: float,
+    pitch: float,
+    phi_sigma: float,
+) -> float:
+    """How many standard deviations the cost gap J(psi_2) - J(psi_1) is above zero.
+
+    With normalised weights v_k and residuals f_k(psi), a residual noise eps_k of variance
+    sigma_k^2 moves the gap by 2 v_k (f_k(psi_2) - f_k(psi_1)) eps_k to first order; bounding the
+    correlation gives var(gap) <= 4 sum v_k^2 (f_k(psi_1)^2 + f_k(psi_2)^2) sigma_k^2, with
+    sigma_k^2 as in the variance model (fit residual or the DoP floor). A plain cost ratio is not
+    enough: with few degrees of freedom the best cost is often tiny by chance, and simulated
+    8-unit rings at a low sun with 10-20 deg AoP noise then accept flipped headings at ratios
+    above 10, whereas this statistic rejected every flipped case above 3.
+    """
+    n = e_b.shape[0]
+    a, b, c = _residual_terms(sun_n, e_b, roll, pitch)
+    ap, bp, cp_ = _residual_terms(sun_n, e_perp, roll, pitch)
+    w_sum = w.sum()
+    c1, s1 = math.cos(psi_1), math.sin(psi_1)
+    c2, s2 = math.cos(psi_2), math.sin(psi_2)
+    resid_var = cost_1 * n / (n - 1.0) if n > 1 else 0.0
+    var_gap = 0.0
+    for i in range(n):
+        v = w[i] / w_sum
+        f1 = a[i] * c1 + b[i] * s1 + c[i]
+        f2 = a[i] * c2 + b[i] * s2 + c[i]
+        g = ap[i] * c1 + bp[i] * s1 + cp_[i]
+        sigma2 = max(resid_var, (phi_sigma * g / dop_u[i]) ** 2)
+        var_gap += 4.0 * v * v * (f1 * f1 + f2 * f2) * sigma2
+    gap = cost_2 - cost_1
+    if var_gap <= 0.0:
+        return np.inf if gap > 0.0 else 0.0
+    return gap / math.sqrt(var_gap)
+
+
+@njit(cache=True, nogil=True)
 def solve_heading(
     sun_az: float,
     sun_alt: float,
@@ -518,9 +569,9 @@ def solve_heading(
     max_sun_alt: float = 1.4835298641951802,  # 85 deg
     min_units: int = 1,
     max_residual: float = 0.3490658503988659,  # 20 deg
-    cost_ratio: float = 4.0,
-    min_cost_gap: float = 1.0e-3,
+    separation_z: float = 4.0,
     phi_sigma: float = 0.017453292519943295,  # 1 deg
+    max_sigma: float = 0.17453292519943295,  # 10 deg
 ) -> tuple[float, float, int]:
     """Absolute heading from K polarization units: (psi_rad, variance_rad2, status).
 
@@ -539,9 +590,13 @@ def solve_heading(
     min_units : fewest units (with DoP >= min_dop) needed.
     max_residual : largest accepted weighted rms misfit angle [rad] at the fitted heading between
         each measured E-vector and the Rayleigh E-vector (see :func:`_misfit_angle_rms`).
-    cost_ratio, min_cost_gap : the second minimum is rejected by the data alone when its cost
-        exceeds both cost_ratio * cost_best and cost_best + min_cost_gap.
+    separation_z : the data alone reject the second minimum when the cost gap exceeds this many
+        of its standard deviations (see :func:`_separation_z`); 4 is about 0.25 % one-sided for
+        a t distribution with the 7 degrees of freedom of an 8-unit ring.
     phi_sigma : AoP noise of a unit at DoP 1, rad; it sets the variance floor (see below).
+    max_sigma : largest accepted heading standard deviation, rad; beyond it the heading is too
+        weakly determined (sun near the zenith, few or noisy units) and the linearised variance
+        itself is no longer trustworthy, so the sample is SINGULAR.
 
     Returns
     -------
@@ -549,9 +604,12 @@ def solve_heading(
 
     Rules, in order: NO_UNITS (no configured unit with a finite reading), SUN_BELOW_HORIZON,
     SUN_NEAR_ZENITH, LOW_DOP (fewer than ``min_units`` units with DoP >= ``min_dop``), SINGULAR
-    (the cost is flat in psi), HIGH_RESIDUAL, AMBIGUOUS (neither the cost nor the prior separates
-    the two minima; a missing prior never becomes a guess), else VALID. When the cost separates
-    the minima (several units off the zenith, sun well above the horizon) the prior is not used.
+    (the cost is flat in psi), HIGH_RESIDUAL, SINGULAR (the standard deviation exceeds
+    ``max_sigma``), AMBIGUOUS (neither the cost nor the prior separates the two minima; a
+    missing prior never becomes a guess), else VALID. When the cost separates the minima
+    (several units off the zenith, sun well above the horizon, low noise) the prior is not
+    consulted; the caller compares the result with its own estimate. When the prior picks the
+    partner minimum, that minimum passes the same residual and variance gates.
 
     Variance (Gauss-Newton, sandwich form): with normalised weights v_k, residual slopes f'_k and
     per-unit residual variances sigma_k^2, var = sum v_k^2 f'_k^2 sigma_k^2 / (sum v_k f'_k^2)^2.
@@ -621,17 +679,17 @@ def solve_heading(
     )
     if curvature < _MIN_CURVATURE:
         return np.nan, np.nan, SINGULAR
-
     if _misfit_angle_rms(psi_best, sun_n, e_b, d_u, w, roll, pitch) > max_residual:
         return np.nan, np.nan, HIGH_RESIDUAL
+    if not variance <= max_sigma * max_sigma:
+        return np.nan, np.nan, SINGULAR
 
     if math.isnan(psi_second):
         return psi_best, variance, VALID
-    separated = (
-        n >= 2
-        and cost_second > cost_ratio * cost_best
-        and cost_second > cost_best + min_cost_gap
-    )
+    separated = n >= 2 and _separation_z(
+        psi_best, psi_second, cost_best, cost_second, sun_n, e_b, e_perp, w, dop_u, roll, pitch,
+        phi_sigma,
+    ) > separation_z
     if separated:
         return psi_best, variance, VALID
     prior = np.nan if prior_psi is None else prior_psi
@@ -640,8 +698,13 @@ def solve_heading(
     if math.isnan(psi):
         return np.nan, np.nan, AMBIGUOUS
     if psi != psi_best:
-        # The prior chose the partner minimum: its own slopes set the variance.
+        # The prior chose the partner minimum: it must fit as well, and its slopes set the
+        # variance.
+        if _misfit_angle_rms(psi, sun_n, e_b, d_u, w, roll, pitch) > max_residual:
+            return np.nan, np.nan, HIGH_RESIDUAL
         variance, _ = _gauss_newton_variance(
             psi, sun_n, e_b, e_perp, w, dop_u, roll, pitch, cost_second, phi_sigma
         )
+        if not variance <= max_sigma * max_sigma:
+            return np.nan, np.nan, SINGULAR
     return psi, variance, VALID

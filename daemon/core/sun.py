@@ -172,9 +172,9 @@ def delta_t_estimate(year_decimal: float) -> float:
     The polynomials of F. Espenak and J. Meeus, "Five Millennium Canon of Solar Eclipses:
     -1999 to +3000", NASA/TP-2006-214141 (also the NASA eclipse web site, "Polynomial
     expressions for Delta T"). They fit the observed values to about 1 s over 1950-2005 and
-    extrapolate after that; by 2025 the extrapolation is about 4 s above the observed value (near
-    69 s). 4 s of delta T is 0.017 deg of the sun's hour angle, so pass the IERS value as
-    ``delta_t_s`` where that matters.
+    extrapolate after that: in 2022-2025 they give 73-74.5 s against an observed 69.2-69.4 s.
+    Those 4-5 s are 0.015-0.021 deg of the sun's hour angle, above the 0.01 deg budget, so pass
+    the IERS value (Bulletin A) as ``delta_t_s`` where that matters.
     """
     y = year_decimal
     if y < -500.0:

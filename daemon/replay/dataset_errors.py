@@ -8,8 +8,9 @@ from pathlib import Path
 class DatasetError(ValueError):
     """A dataset problem, located as precisely as possible (file, 1-based data row, column)."""
 
-    def __init__(self, path: str | Path, message: str, row: int | None = None,
-                 column: str | None = None) -> None:
+    def __init__(
+        self, path: str | Path, message: str, row: int | None = None, column: str | None = None
+    ) -> None:
         where = str(path)
         if row is not None:
             where += f", row {row}"

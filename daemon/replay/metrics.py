@@ -1,6 +1,7 @@
 """Metrics of EVALUATION.md: heading error, template-recognition precision/recall, map accuracy.
 
-Pure functions on numpy arrays. Angles in radians unless a name ends in ``_deg``; distances in metres.
+Pure functions on numpy arrays. Angles in radians unless a name ends in ``_deg``; distances in
+metres.
 """
 
 from __future__ import annotations
@@ -13,24 +14,25 @@ import numpy as np
 
 def wrap_pi_array(a: np.ndarray) -> np.ndarray:
     """Wrap angles to (-pi, pi] elementwise (radians)."""
-    w = np.asarray(a, dtype=np.float64) - 2.0 * np.pi * np.floor(np.asarray(a) / (2.0 * np.pi) + 0.5)
+    w = np.asarray(a, dtype=np.float64) - 2.0 * np.pi * np.floor(
+        np.asarray(a) / (2.0 * np.pi) + 0.5
+    )
     return np.where(w <= -np.pi, w + 2.0 * np.pi, w)
 
 
 def circular_median(a: np.ndarray) -> float:
     """The angle minimising the sum of absolute wrapped deviations (radians).
 
-    Evaluated on the samples themselves (the minimiser of an L1 circular cost lies at a sample), so it is
+    Evaluated on the samples themselves (the minimiser of an L1 circular cost lies at a sample), so
+    it is
     exact and robust to a minority of outliers, unlike the circular mean.
     """
     a = np.asarray(a, dtype=np.float64)
     a = a[np.isfinite(a)]
     if a.size == 0:
         return math.nan
-    if a.size > 2000:  # subsample the candidates, not the cost, to bound the O(n^2) search
-        cand = a[np.linspace(0, a.size - 1, 2000).astype(int)]
-    else:
-        cand = a
+    # subsample the candidates, not the cost, to bound the O(n^2) search
+    cand = a[np.linspace(0, a.size - 1, 2000).astype(int)] if a.size > 2000 else a
     cost = np.abs(wrap_pi_array(a[None, :] - cand[:, None])).sum(axis=1)
     return float(np.mod(cand[int(np.argmin(cost))], 2.0 * np.pi))
 
@@ -48,8 +50,10 @@ class PrecisionRecall:
 def precision_recall(matched: np.ndarray, correct: np.ndarray) -> PrecisionRecall:
     """Template recognition over evaluated frames.
 
-    ``matched[i]``: the core recognised a stored template at frame i; ``correct[i]``: that template was
-    created within the correctness radius of frame i (only meaningful where matched). precision = correct /
+    ``matched[i]``: the core recognised a stored template at frame i; ``correct[i]``: that template
+    was
+    created within the correctness radius of frame i (only meaningful where matched). precision =
+    correct /
     matched (NaN if nothing matched), recall = correct / evaluated frames.
     """
     matched = np.asarray(matched, dtype=bool)
@@ -61,12 +65,14 @@ def precision_recall(matched: np.ndarray, correct: np.ndarray) -> PrecisionRecal
     return PrecisionRecall(p, r, f1, m, c, n)
 
 
-def pr_curve(best_distance: np.ndarray, best_correct: np.ndarray,
-             thresholds: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def pr_curve(
+    best_distance: np.ndarray, best_correct: np.ndarray, thresholds: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Precision and recall as the match threshold sweeps over the logged best distances.
 
     At threshold t a frame is "matched" when its best distance is < t. Frames with no candidate have
-    ``best_distance`` = inf (never matched). Returns (thresholds, precision, recall); precision is NaN
+    ``best_distance`` = inf (never matched). Returns (thresholds, precision, recall); precision is
+    NaN
     where nothing is matched.
     """
     d = np.asarray(best_distance, dtype=np.float64)
@@ -74,7 +80,9 @@ def pr_curve(best_distance: np.ndarray, best_correct: np.ndarray,
     n = d.size
     if thresholds is None:
         finite = np.unique(d[np.isfinite(d)])
-        thresholds = np.concatenate([finite + 1e-12, [np.inf]]) if finite.size else np.array([np.inf])
+        thresholds = (
+            np.concatenate([finite + 1e-12, [np.inf]]) if finite.size else np.array([np.inf])
+        )
     order = np.argsort(d, kind="stable")
     ds, oks = d[order], ok[order]
     cum_correct = np.concatenate([[0], np.cumsum(oks)])
@@ -115,9 +123,10 @@ def ate(est: np.ndarray, ref: np.ndarray, align: bool = False) -> tuple[float, f
     return float(np.sqrt(np.mean(err**2))), float(np.median(err))
 
 
-def false_loop_fraction(loop_src_along_m: np.ndarray, loop_dst_along_m: np.ndarray,
-                        radius_m: float = 500.0) -> float:
-    """Fraction of loop-closure links joining places more than ``radius_m`` apart (NaN: no loops)."""
+def false_loop_fraction(
+    loop_src_along_m: np.ndarray, loop_dst_along_m: np.ndarray, radius_m: float = 500.0
+) -> float:
+    """Fraction of loop-closure links joining places over ``radius_m`` apart (NaN: none)."""
     a = np.asarray(loop_src_along_m, dtype=np.float64)
     b = np.asarray(loop_dst_along_m, dtype=np.float64)
     if a.size == 0:

@@ -4,8 +4,10 @@ Layout: ``DATASET/summer/frames.csv`` and ``DATASET/winter/frames.csv`` with the
 (see the data's README for the columns). Frame n shows the same place in both seasons.
 
 Heading input is the GPS course plus seeded Gaussian noise of ``heading_noise_deg`` (an emulated
-skylight compass), invalid on dark frames (tunnels: no sky). Speed is the season's GPS speed; the time
-step is the difference of the season's own ``utc_sec_of_day`` (winter frames are synchronised to summer
+skylight compass), invalid on dark frames (tunnels: no sky). Speed is the season's GPS speed; the
+time
+step is the difference of the season's own ``utc_sec_of_day`` (winter frames are synchronised to
+summer
 by position, so winter's own clock gives winter's speed the right distance per frame).
 """
 
@@ -22,8 +24,17 @@ import numpy as np
 
 from .dataset_errors import DatasetError, SkipCounter
 
-REQUIRED = ("frame", "image", "utc_sec_of_day", "course_deg", "speed_mps", "x_m", "y_m",
-            "along_track_m", "dark")
+REQUIRED = (
+    "frame",
+    "image",
+    "utc_sec_of_day",
+    "course_deg",
+    "speed_mps",
+    "x_m",
+    "y_m",
+    "along_track_m",
+    "dark",
+)
 
 
 @dataclass(frozen=True)
@@ -69,8 +80,9 @@ def read_season(folder: Path, season: str, skip: SkipCounter) -> list[dict[str, 
             try:
                 t = _float(path, i, "utc_sec_of_day", rec["utc_sec_of_day"])
                 if t < last_t:
-                    raise DatasetError(path, f"time goes backwards ({t} after {last_t})", i,
-                                       "utc_sec_of_day")
+                    raise DatasetError(
+                        path, f"time goes backwards ({t} after {last_t})", i, "utc_sec_of_day"
+                    )
                 speed = _float(path, i, "speed_mps", rec["speed_mps"] or "nan")
                 row = {
                     "frame": int(_float(path, i, "frame", rec["frame"])),
@@ -94,10 +106,15 @@ def read_season(folder: Path, season: str, skip: SkipCounter) -> list[dict[str, 
     return rows
 
 
-def iter_nordland(dataset: str | Path, seed: int = 0, heading_noise_deg: float = 1.0,
-                  skip_bad: bool = False, seasons: tuple[str, ...] = ("summer", "winter"),
-                  limit: int | None = None, skip: SkipCounter | None = None
-                  ) -> Iterator[NordlandFrame]:
+def iter_nordland(
+    dataset: str | Path,
+    seed: int = 0,
+    heading_noise_deg: float = 1.0,
+    skip_bad: bool = False,
+    seasons: tuple[str, ...] = ("summer", "winter"),
+    limit: int | None = None,
+    skip: SkipCounter | None = None,
+) -> Iterator[NordlandFrame]:
     """Yield the frames of each season in order (summer first), images loaded lazily.
 
     ``limit`` keeps the first N frames of each season (for quick runs and CI slices).
@@ -115,23 +132,39 @@ def iter_nordland(dataset: str | Path, seed: int = 0, heading_noise_deg: float =
             img_path = row["image"]
             image = cv2.imread(str(img_path), cv2.IMREAD_GRAYSCALE)
             if image is None:
-                skip.handle(DatasetError(root / season / "frames.csv",
-                                         f"unreadable image {img_path}", int(row["row"]), "image"))
+                skip.handle(
+                    DatasetError(
+                        root / season / "frames.csv",
+                        f"unreadable image {img_path}",
+                        int(row["row"]),
+                        "image",
+                    )
+                )
                 continue
             t = float(row["t"])  # type: ignore[arg-type]
             dt = 0.0 if prev_t is None else t - prev_t
             prev_t = t
             speed = float(row["speed_mps"])  # type: ignore[arg-type]
             if not math.isfinite(speed):
-                speed = last_speed  # GPS outage: hold the last speed (documented in the data README)
+                speed = (
+                    last_speed  # GPS outage: hold the last speed (documented in the data README)
+                )
             last_speed = speed
             course = math.radians(float(row["course_deg"]))  # type: ignore[arg-type]
             noise = math.radians(heading_noise_deg) * float(rng.standard_normal())
             dark = bool(row["dark"])
             heading = math.nan if dark else (course + noise) % (2 * math.pi)
             yield NordlandFrame(
-                season=season, frame=int(row["frame"]), image=image, dt_s=dt,  # type: ignore[arg-type]
-                speed_mps=speed, course_rad=course, heading_rad=heading, heading_valid=not dark,
-                dark=dark, x_east_m=float(row["x_m"]), y_north_m=float(row["y_m"]),  # type: ignore[arg-type]
+                season=season,
+                frame=int(row["frame"]),
+                image=image,
+                dt_s=dt,  # type: ignore[arg-type]
+                speed_mps=speed,
+                course_rad=course,
+                heading_rad=heading,
+                heading_valid=not dark,
+                dark=dark,
+                x_east_m=float(row["x_m"]),
+                y_north_m=float(row["y_m"]),  # type: ignore[arg-type]
                 along_track_m=float(row["along_track_m"]),  # type: ignore[arg-type]
             )

@@ -1,0 +1,162 @@
+"""From polarization samples to heading fixes: group the units of one sensor reading, add the sun
+and the tilt, solve, and hand valid fixes to the heading filter.
+
+Runs on the event loop (the solve is a few tens of microseconds), so that a skylight sample reaches
+the fixed-rate publisher without waiting for the camera-rate core step.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from skynav.drivers.samples import AttitudeSample, GnssFix, PolarizationSample, UtcTime
+
+from .core.compass import CompassParams, HeadingFix, SkyCompass
+from .core.skylight import ring_mount, zenith_mount
+from .heading_filter import HeadingFilter
+
+
+@dataclass(frozen=True)
+class UnitMount:
+    unit: int
+    azimuth_deg: float
+    elevation_deg: float
+    rotation_deg: float = 0.0
+    weight: float = 1.0
+
+
+def mounts_from_config(units: list[dict[str, float]]) -> list[UnitMount]:
+    return [
+        UnitMount(
+            int(u["unit"]),
+            float(u["azimuth_deg"]),
+            float(u["elevation_deg"]),
+            float(u.get("rotation_deg", 0.0)),
+            float(u.get("weight", 1.0)),
+        )
+        for u in units
+    ]
+
+
+def mount_vectors(mounts: list[UnitMount]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(d, r1, r2) arrays (K, 3) in the body frame; elevation 90 deg = a zenith unit whose 0-degree
+    analyser axis is rotated by ``rotation_deg`` from forward (clockwise seen from above)."""
+    rows = []
+    for m in mounts:
+        if m.elevation_deg >= 89.999:
+            rows.append(zenith_mount(math.radians(m.rotation_deg)))
+        else:
+            rows.append(ring_mount(math.radians(m.azimuth_deg), math.radians(m.elevation_deg)))
+    return (
+        np.array([r[0] for r in rows]),
+        np.array([r[1] for r in rows]),
+        np.array([r[2] for r in rows]),
+    )
+
+
+class SkyPipeline:
+    """Collects the units' samples of one sensor timestamp, solves for the heading, and feeds the
+    heading filter. The latest GNSS fix, UTC time and attitude are pushed in by the supervisor."""
+
+    def __init__(
+        self,
+        mounts: list[UnitMount],
+        compass_params: CompassParams,
+        heading_filter: HeadingFilter,
+        fallback_lat_deg: float = math.nan,
+        fallback_lon_deg: float = math.nan,
+        on_fix: Callable[[HeadingFix, float], None] | None = None,
+    ) -> None:
+        self.mounts = mounts
+        self.index = {m.unit: i for i, m in enumerate(mounts)}
+        d, r1, r2 = mount_vectors(mounts)
+        weights = np.array([m.weight for m in mounts])
+        self.compass = SkyCompass(d, r1, r2, weights, compass_params)
+        self.filter = heading_filter
+        self.fallback = (fallback_lat_deg, fallback_lon_deg)
+        self.on_fix = on_fix
+        k = len(mounts)
+        self._phis = np.full(k, np.nan)
+        self._dops = np.full(k, np.nan)
+        self._t_ms: int | None = None
+        self._t_mono = math.nan
+        self.gnss: GnssFix | None = None
+        self.utc: UtcTime | None = None
+        self.attitude: AttitudeSample | None = None
+        self.last_fix: HeadingFix | None = None
+        self.last_fix_t = -math.inf
+        self.counts = {
+            "readings": 0,
+            "fixes_valid": 0,
+            "fixes_invalid": 0,
+            "no_time": 0,
+            "no_position": 0,
+        }
+
+    # ------------------------------------------------------------------ context
+    def unix_time(self, t_mono: float) -> float:
+        """UTC (Unix s) at monotonic time t_mono from the latest autopilot time (NaN: none)."""
+        if self.utc is None:
+            return math.nan
+        return self.utc.unix_time_s + (t_mono - self.utc.t_mono)
+
+    def position(self) -> tuple[float, float]:
+        if self.gnss is not None and self.gnss.fix_type >= 2:
+            return self.gnss.lat_deg, self.gnss.lon_deg
+        return self.fallback
+
+    # ------------------------------------------------------------------ samples
+    def on_sample(self, s: PolarizationSample) -> None:
+        i = self.index.get(s.unit)
+        if i is None:
+            return
+        if self._t_ms is not None and s.t_sensor_ms != self._t_ms:
+            self._solve()
+        if self._t_ms is None or s.t_sensor_ms != self._t_ms:
+            self._t_ms = s.t_sensor_ms
+            self._t_mono = s.t_mono
+            self._phis[:] = np.nan
+            self._dops[:] = np.nan
+        self._phis[i] = s.aop_rad
+        self._dops[i] = s.dop
+        if not np.isnan(self._phis).any():
+            self._solve()
+
+    def _solve(self) -> None:
+        if self._t_ms is None:
+            return
+        t = self._t_mono
+        self._t_ms = None
+        self.counts["readings"] += 1
+        unix = self.unix_time(t)
+        lat, lon = self.position()
+        if not math.isfinite(unix):
+            self.counts["no_time"] += 1
+        if not (math.isfinite(lat) and math.isfinite(lon)):
+            self.counts["no_position"] += 1
+        att = self.attitude
+        roll = att.roll if att is not None else 0.0
+        pitch = att.pitch if att is not None else 0.0
+        prior, prior_sigma = math.nan, math.nan
+        h, var, valid, _ = self.filter.estimate(t)
+        if valid:
+            prior, prior_sigma = h, math.sqrt(var)
+        fix = self.compass.update(
+            unix, lat, lon, self._phis.copy(), self._dops.copy(), roll, pitch, prior, prior_sigma
+        )
+        self.last_fix = fix
+        self.last_fix_t = t
+        if fix.valid:
+            self.counts["fixes_valid"] += 1
+            self.filter.correct(t, fix.psi_rad, fix.variance_rad2)
+        else:
+            self.counts["fixes_invalid"] += 1
+        if self.on_fix is not None:
+            self.on_fix(fix, t)
+
+    def on_attitude(self, a: AttitudeSample) -> None:
+        self.attitude = a
+        self.filter.propagate_attitude(a)

@@ -1,0 +1,165 @@
+"""Tests of the fixed-rate publisher on the real event loop. The machine is shared, so nothing here
+asserts a jitter figure: only tick counts, the deadline each tick belongs to, monotonicity, and that
+no tick ever starts before its deadline (benchmarks/publisher_latency.py measures the timing)."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import time
+
+import numpy as np
+import pytest
+from skynav.core.errors import ParameterError
+from skynav.estimates import Degraded, NavEstimate
+from skynav.publisher import FixedRatePublisher
+
+
+def estimate(t: float) -> NavEstimate:
+    return NavEstimate(t, 1.0, 1e-4, True, 0.0, 0.0, 0.0, 1.0, False, 0.0, 0.0, 0, Degraded.NONE)
+
+
+def run(coro):
+    return asyncio.run(coro)
+
+
+async def publish_for(pub: FixedRatePublisher, seconds: float) -> None:
+    pub.start()
+    await asyncio.sleep(seconds)
+    await pub.stop()
+
+
+@pytest.mark.parametrize(("rate", "seconds"), [(50.0, 1.0), (200.0, 0.5)])
+def test_ticks_land_on_their_own_deadlines(rate, seconds):
+    times: list[float] = []
+    pub = FixedRatePublisher(rate, estimate, [lambda est: times.append(est.t_mono)])
+
+    async def main():
+        t0 = time.monotonic() + 0.05
+        pub.start(t0=t0)
+        await asyncio.sleep(0.05 + seconds - 0.5 / rate)  # stop half a period after deadline N
+        await pub.stop()
+        return t0
+
+    t0 = run(main())
+    n = round(seconds * rate)  # deadlines 0 .. n inclusive lie in the window
+    st = pub.stats()
+    assert st.ticks == len(times)
+    assert st.ticks + st.missed_deadlines in (n, n + 1)
+    if rate == 50.0:
+        assert abs(st.ticks - n) <= 1
+    else:  # 200 Hz on a shared 2-core machine: a few may be missed, most must not
+        assert st.ticks >= 0.5 * n
+    t = np.asarray(times)
+    k = np.rint((t - t0) * rate).astype(int)  # the deadline each tick was for
+    assert np.all(np.diff(t) > 0) and np.all(np.diff(k) >= 1)  # monotonic, one tick per deadline
+    assert np.all(t >= t0 + k / rate)  # never early
+    assert np.all(t - (t0 + k / rate) <= 0.5 / rate)  # and within the lateness bound
+
+
+def test_stats_percentiles_match_the_ticks_seen_by_the_sink():
+    times: list[float] = []
+    pub = FixedRatePublisher(100.0, estimate, [lambda est: times.append(est.t_mono)])
+    run(publish_for(pub, 0.3))
+    late = np.asarray(times) - (pub.t0 + np.rint((np.asarray(times) - pub.t0) * 100.0) / 100.0)
+    st = pub.stats()
+    assert st.lateness_p50_s == pytest.approx(np.percentile(late, 50), abs=1e-12)
+    assert st.lateness_p99_s == pytest.approx(np.percentile(late, 99), abs=1e-12)
+    assert st.lateness_max_s == pytest.approx(late.max(), abs=1e-12)
+    np.testing.assert_allclose(pub.lateness_samples(), late, atol=1e-12)
+
+
+def test_raising_sink_is_counted_logged_rate_limited_and_does_not_stop(caplog):
+    good: list[float] = []
+
+    def bad(est: NavEstimate) -> None:
+        raise RuntimeError("socket gone")
+
+    pub = FixedRatePublisher(50.0, estimate, [bad, good.append], sink_names=["bad", "good"],
+                             error_log_interval_s=60.0)
+    with caplog.at_level(logging.WARNING, logger="skynav.publisher"):
+        run(publish_for(pub, 0.5))
+    st = pub.stats()
+    assert st.ticks >= 20 and len(good) == st.ticks  # the good sink saw every tick
+    assert st.sink_errors == {"bad": st.ticks, "good": 0}
+    logged = [r for r in caplog.records if "socket gone" in r.getMessage()]
+    assert len(logged) == 1  # once per kind within the interval
+
+
+def test_raising_or_empty_source_is_counted():
+    calls = {"n": 0}
+
+    def source(t: float) -> NavEstimate | None:
+        calls["n"] += 1
+        if calls["n"] % 3 == 0:
+            raise ValueError("boom")
+        return None if calls["n"] % 3 == 1 else estimate(t)
+
+    seen: list[NavEstimate] = []
+    pub = FixedRatePublisher(50.0, source, [seen.append])
+    run(publish_for(pub, 0.4))
+    st = pub.stats()
+    assert st.ticks == calls["n"]
+    assert st.source_errors == calls["n"] // 3
+    assert st.empty == (calls["n"] + 2) // 3
+    assert len(seen) == st.ticks - st.source_errors - st.empty
+
+
+def test_blocked_loop_skips_missed_deadlines_without_bunching():
+    rate = 50.0
+    times: list[float] = []
+
+    def sink(est: NavEstimate) -> None:
+        times.append(est.t_mono)
+        if len(times) == 5:
+            time.sleep(3.6 / rate)  # blocks the loop past the next 3 deadlines
+
+    pub = FixedRatePublisher(rate, estimate, [sink])
+    run(publish_for(pub, 0.6))
+    st = pub.stats()
+    k = np.rint((np.asarray(times) - pub.t0) * rate).astype(int)
+    assert st.missed_deadlines >= 3
+    assert k[5] - k[4] >= 4  # deadlines 5..7 after the blocked one were skipped, not replayed
+    gaps = np.diff(times)
+    assert gaps.min() > 0.5 / rate  # never two ticks back to back to catch up
+    assert st.ticks + st.missed_deadlines == k[-1] + 1
+
+
+def test_stop_returns_promptly_and_is_idempotent():
+    async def main():
+        pub = FixedRatePublisher(1.0, estimate, [])  # 1 s period: stop must not wait for it
+        await pub.stop()  # before start: no-op
+        pub.start()
+        await asyncio.sleep(0.05)
+        assert pub.running
+        t = time.monotonic()
+        await pub.stop()
+        elapsed = time.monotonic() - t
+        await pub.stop()
+        assert not pub.running
+        return elapsed
+
+    assert run(main()) < 0.2
+
+
+def test_busy_and_plain_waits_also_keep_the_schedule():
+    for mode in ("busy", "none"):
+        times: list[float] = []
+        pub = FixedRatePublisher(50.0, estimate, [lambda e, out=times: out.append(e.t_mono)],
+                                 fine_wait=mode)
+        run(publish_for(pub, 0.3))
+        k = np.rint((np.asarray(times) - pub.t0) * 50.0)
+        assert np.all(np.diff(k) >= 1) and np.all(np.asarray(times) >= pub.t0 + k / 50.0)
+        assert pub.stats().ticks + pub.stats().missed_deadlines >= 14
+
+
+@pytest.mark.parametrize("rate", [0.0, 0.5, 401.0, math.nan, math.inf])
+def test_rate_outside_1_to_400_hz_is_rejected(rate):
+    with pytest.raises(ParameterError):
+        FixedRatePublisher(rate, estimate, [])
+
+
+def test_sink_names_must_match_sinks():
+    with pytest.raises(ParameterError):
+        FixedRatePublisher(10.0, estimate, [print, print], sink_names=["a"])
