@@ -23,6 +23,7 @@ class Degraded(enum.IntFlag):
     AUTOPILOT_LOST = 1 << 5
     NO_SENSOR = 1 << 6  # the skylight sensor itself is absent or silent
     MAP_STORE = 1 << 7  # the map cannot be written (disk full, read-only)
+    STARTING = 1 << 8  # devices are still coming up (the first seconds after start)
 
     def describe(self) -> str:
         """Short, stable, space-separated names for logs and status lines ("ok" when NONE)."""

@@ -26,6 +26,7 @@ PROVIDES = {
     Degraded.NO_ATTITUDE: "heading without tilt compensation or gyro propagation",
     Degraded.AUTOPILOT_LOST: "Zenoh outputs only; MAVLink resumes when the autopilot returns",
     Degraded.MAP_STORE: "the map is kept in memory; writes are retried",
+    Degraded.STARTING: "nothing fusable yet",
 }
 
 
@@ -45,13 +46,24 @@ class HealthInputs:
 
 
 class Health:
-    def __init__(self, sky_timeout_s: float = 2.0, attitude_timeout_s: float = 1.0) -> None:
+    def __init__(self, sky_timeout_s: float = 2.0, attitude_timeout_s: float = 1.0,
+                 startup_grace_s: float = 3.0) -> None:
         self.sky_timeout_s = sky_timeout_s
         self.attitude_timeout_s = attitude_timeout_s
-        self.state = Degraded.NONE
+        self.startup_grace_s = startup_grace_s
+        self.state = Degraded.STARTING
         self.changes = 0
 
-    def evaluate(self, h: HealthInputs) -> Degraded:
+    def evaluate(self, h: HealthInputs, uptime_s: float = math.inf) -> Degraded:
+        """The conditions that hold now. During the first ``startup_grace_s`` seconds, conditions
+        still coming up are reported as STARTING instead of being logged as faults."""
+        d = self._conditions(h)
+        if uptime_s < self.startup_grace_s and d != Degraded.NONE:
+            d = Degraded.STARTING | (d & (Degraded.MAP_STORE | Degraded.NO_FIX))
+        self._log_change(d)
+        return d
+
+    def _conditions(self, h: HealthInputs) -> Degraded:
         d = Degraded.NONE
         if not h.sensor_ok:
             d |= Degraded.NO_SENSOR
@@ -77,7 +89,6 @@ class Health:
             d |= Degraded.AUTOPILOT_LOST
         if not h.map_store_ok:
             d |= Degraded.MAP_STORE
-        self._log_change(d)
         return d
 
     def _log_change(self, new: Degraded) -> None:
@@ -88,12 +99,14 @@ class Health:
         lost = new & ~old
         back = old & ~new
         for flag in Degraded:
-            if flag and flag in lost:
+            if flag and flag in lost and flag != Degraded.STARTING:
                 log.warning(
                     "degraded: %s (still provided: %s)", flag.name.lower(), PROVIDES.get(flag, "-")
                 )
-            if flag and flag in back:
+            if flag and flag in back and flag != Degraded.STARTING:
                 log.info("recovered: %s", flag.name.lower())
+            elif flag == Degraded.STARTING and flag in back:
+                log.info("started: %s", new.describe())
         self.state = new
 
     @staticmethod

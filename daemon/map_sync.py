@@ -1,18 +1,24 @@
 """Keeps the SQLite map store in step with the navigator's in-memory map.
 
-Called in the core thread right after each step, so the arrays it reads are never being changed
-under it. Appends what is new (templates, nodes, edges: the store's rows are append-only, so the
-k-th
-row is object k) and rewrites the positions that relaxation moved by more than ``move_tolerance_m``.
-A failed write (disk full, read-only) leaves the rows queued in the store for retry and is reported
-as
+Two halves, so that a slow disk never stalls the core step (one durable commit costs 20-40 ms on an
+SD card or a VM disk, ten times the step itself):
+
+* :meth:`MapSync.collect` runs in the core thread right after each step, while the arrays cannot
+  change under it, and copies out what is new: templates, nodes, edges (the store's rows are
+  append-only, so the k-th row is object k) and the positions that relaxation moved by more than
+  ``move_tolerance_m``.
+* :meth:`MapSync.write` runs in the map-writer thread and commits one batch in one transaction.
+  Batches are written in order; a node is reported (Zenoh ``nodes``) only after its commit, so a
+  reported node survives a SIGKILL or a power cut.
+
+A failed write (disk full, read-only) leaves the rows queued in the store for retry and is reported as
 a degraded map store; the navigator's map stays valid in memory.
 """
 
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -22,9 +28,24 @@ from .map_store import MapStore, MapStoreWriteError
 log = logging.getLogger(__name__)
 
 
+@dataclass
+class Batch:
+    """Rows to append (with their indices) and positions to rewrite."""
+
+    templates: list[tuple[int, np.ndarray, float, int]] = field(default_factory=list)
+    nodes: list[tuple[int, np.ndarray, int, np.ndarray, np.ndarray, float]] = field(
+        default_factory=list)
+    edges: list[tuple[int, int, int, np.ndarray, float]] = field(default_factory=list)
+    moved_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    moved_pos: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
+
+    def empty(self) -> bool:
+        return not (self.templates or self.nodes or self.edges or len(self.moved_ids))
+
+
 @dataclass(frozen=True)
 class SyncResult:
-    """What one sync wrote: new node ids, moved node ids, and whether the store is healthy."""
+    """What one write committed: new node ids, moved node ids, and whether the store is healthy."""
 
     new_nodes: tuple[int, ...]
     moved_nodes: tuple[int, ...]
@@ -35,80 +56,72 @@ class MapSync:
     def __init__(self, store: MapStore, move_tolerance_m: float = 0.01) -> None:
         self.store = store
         self.move_tolerance_m = move_tolerance_m
-        self._persisted_pos = np.zeros((0, 3))
+        self._n_t = store.n_templates
+        self._n_n = store.n_nodes
+        self._n_e = store.n_edges
+        self._pos = np.zeros((0, 3))  # positions as last collected
         self._failed = False
+        self._unreported: list[int] = []  # nodes of failed batches: reported once committed
 
     def attach(self, nav: Navigator) -> None:
-        """Remember the positions of a map just loaded from the store (nothing to write)."""
-        self._persisted_pos = nav.map.to_arrays()["pos"][:, :3].copy()
+        """Start from a map just loaded from the store (nothing to write yet)."""
+        self._pos = nav.map.positions()[:, :3].copy()
+        self._n_t, self._n_n, self._n_e = len(nav.templates), nav.map.n_nodes, nav.map.n_edges
 
-    def sync(self, nav: Navigator) -> SyncResult:
+    def collect(self, nav: Navigator) -> Batch | None:
+        """Copy out what changed since the last collect (core thread). None: nothing changed."""
+        m, tm = nav.map, nav.templates
+        n_t, n_n, n_e = len(tm), m.n_nodes, m.n_edges
+        pos = m.positions()
+        b = Batch()
+        if n_t > self._n_t:
+            data, headings, tags = tm.templates, tm.headings, tm.tags
+            b.templates = [(i, np.array(data[i]), float(headings[i]), int(tags[i]))
+                           for i in range(self._n_t, n_t)]
+        if n_n > self._n_n or n_e > self._n_e:
+            a = m.to_arrays()
+            b.nodes = [(i, a["pos"][i], int(a["template_id"][i]), a["gc_centre"][i],
+                        a["hd_centre"][i], float(a["created_t"][i])) for i in range(self._n_n, n_n)]
+            b.edges = [(j, int(a["edge_src"][j]), int(a["edge_dst"][j]), a["edge_delta"][j],
+                        float(a["edge_bearing"][j])) for j in range(self._n_e, n_e)]
+        k = len(self._pos)
+        if k:
+            shift = np.max(np.abs(pos[:k, :3] - self._pos), axis=1)
+            ids = np.flatnonzero(shift > self.move_tolerance_m)
+            if ids.size:
+                b.moved_ids, b.moved_pos = ids, pos[ids].copy()
+                self._pos[ids] = pos[ids, :3]
+        if n_n > k:
+            self._pos = np.vstack([self._pos, pos[k:, :3]])
+        self._n_t, self._n_n, self._n_e = n_t, n_n, n_e
+        return None if b.empty() else b
+
+    def write(self, b: Batch) -> SyncResult:
+        """Commit one batch (map-writer thread)."""
         st = self.store
-        m = nav.map
-        tm = nav.templates
-        n_new_t = len(tm) - st.n_templates
-        n_nodes = m.n_nodes
-        n_new_n = n_nodes - st.n_nodes
-        n_new_e = m.n_edges - st.n_edges
-        new_nodes = tuple(range(st.n_nodes, n_nodes))
-        moved: tuple[int, ...] = ()
-        if (
-            n_new_t <= 0
-            and n_new_n <= 0
-            and n_new_e <= 0
-            and n_nodes == len(self._persisted_pos)
-            and not self._failed
-            and not self._maybe_moved(nav)
-        ):
-            return SyncResult((), (), True)
-        arrays = m.to_arrays()
-        pos = arrays["pos"]
         try:
             with st.batch():
-                data, headings, tags = tm.templates, tm.headings, tm.tags
-                for i in range(st.n_templates, len(tm)):
-                    st.add_template(i, data[i], float(headings[i]), int(tags[i]))
-                for i in range(st.n_nodes, n_nodes):
-                    st.add_node(
-                        i,
-                        pos[i],
-                        int(arrays["template_id"][i]),
-                        arrays["gc_centre"][i],
-                        arrays["hd_centre"][i],
-                        float(arrays["created_t"][i]),
-                    )
-                for j in range(st.n_edges, m.n_edges):
-                    st.add_edge(
-                        j,
-                        int(arrays["edge_src"][j]),
-                        int(arrays["edge_dst"][j]),
-                        arrays["edge_delta"][j],
-                        float(arrays["edge_bearing"][j]),
-                    )
-                old = self._persisted_pos
-                k = len(old)
-                if k:
-                    shift = np.linalg.norm(pos[:k, :3] - old, axis=1)
-                    ids = np.flatnonzero(shift > self.move_tolerance_m)
-                    if ids.size:
-                        st.update_positions(ids, pos[ids])
-                        moved = tuple(int(i) for i in ids)
+                for i, row, heading, tag in b.templates:
+                    st.add_template(i, row, heading, tag)
+                for i, pos, tid, gc, hd, t in b.nodes:
+                    st.add_node(i, pos, tid, gc, hd, t)
+                for j, src, dst, delta, bearing in b.edges:
+                    st.add_edge(j, src, dst, delta, bearing)
+                if len(b.moved_ids):
+                    st.update_positions(b.moved_ids, b.moved_pos)
         except MapStoreWriteError as exc:
             if not self._failed:
                 log.error("map store: %s; the map is kept in memory and writes are retried", exc)
             self._failed = True
-            self._persisted_pos = pos[:, :3].copy()
-            return SyncResult(new_nodes, moved, False)
+            self._unreported += [n[0] for n in b.nodes]
+            return SyncResult((), (), False)
         if self._failed:
             log.info("map store: writes succeed again")
         self._failed = False
-        self._persisted_pos = pos[:, :3].copy()
-        return SyncResult(new_nodes, moved, True)
+        new = tuple(self._unreported + [n[0] for n in b.nodes])
+        self._unreported = []
+        return SyncResult(new, tuple(int(i) for i in b.moved_ids), True)
 
-    def _maybe_moved(self, nav: Navigator) -> bool:
-        pos = nav.map.positions()
-        if len(pos) != len(self._persisted_pos):
-            return True
-        return bool(len(pos)) and bool(
-            np.max(np.abs(pos[:, :3] - self._persisted_pos)) > self.move_tolerance_m
-        )
+    @property
+    def healthy(self) -> bool:
+        return not self._failed

@@ -250,6 +250,11 @@ class FixedRatePublisher:
     async def __aexit__(self, *exc: object) -> None:
         await self.stop()
 
+    @property
+    def next_index(self) -> int:
+        """Index of the next deadline; every earlier one was either ticked or counted missed."""
+        return self._k
+
     def deadline(self, k: int) -> float:
         """Clock time (s) of deadline ``k``."""
         return self.t0 + k / self.rate_hz

@@ -81,6 +81,7 @@ class SkyPipeline:
         k = len(mounts)
         self._phis = np.full(k, np.nan)
         self._dops = np.full(k, np.nan)
+        self._s0 = np.full(k, np.nan)  # total intensity per unit (raw units only): sun-side cue
         self._t_ms: int | None = None
         self._t_mono = math.nan
         self.gnss: GnssFix | None = None
@@ -120,8 +121,11 @@ class SkyPipeline:
             self._t_mono = s.t_mono
             self._phis[:] = np.nan
             self._dops[:] = np.nan
+            self._s0[:] = np.nan
         self._phis[i] = s.aop_rad
         self._dops[i] = s.dop
+        if s.raw is not None:
+            self._s0[i] = 0.5 * sum(s.raw)
         if not np.isnan(self._phis).any():
             self._solve()
 
@@ -133,10 +137,12 @@ class SkyPipeline:
         self.counts["readings"] += 1
         unix = self.unix_time(t)
         lat, lon = self.position()
-        if not math.isfinite(unix):
-            self.counts["no_time"] += 1
-        if not (math.isfinite(lat) and math.isfinite(lon)):
-            self.counts["no_position"] += 1
+        if not math.isfinite(unix) or not (math.isfinite(lat) and math.isfinite(lon)):
+            # the sun is unknown without UTC time and a position: no heading at all
+            self.counts["no_time" if not math.isfinite(unix) else "no_position"] += 1
+            self.last_fix = None
+            self.last_fix_t = t
+            return
         att = self.attitude
         roll = att.roll if att is not None else 0.0
         pitch = att.pitch if att is not None else 0.0

@@ -39,7 +39,7 @@ from .estimates import Degraded, MapEdge, MapNode, NavEstimate
 from .heading_filter import HeadingFilter
 from .health import Health, HealthInputs
 from .map_store import MapStore, MapStoreError
-from .map_sync import MapSync, SyncResult
+from .map_sync import Batch, MapSync, SyncResult
 from .outputs.mavlink_output import MavlinkOutput
 from .outputs.zenoh_output import MapSnapshot, ZenohOutput, ZenohOutputError
 from .publisher import FixedRatePublisher
@@ -97,6 +97,8 @@ class Supervisor:
         self.notifier = Notifier.from_env()
         self.watchdog = Watchdog(self.notifier)
         self._core_exec = ThreadPoolExecutor(max_workers=1, thread_name_prefix="core")
+        # one writer thread: durable commits take tens of ms and must not delay the core step
+        self._writer_exec = ThreadPoolExecutor(max_workers=1, thread_name_prefix="map-writer")
         self._core_busy = False
         self._tasks: list[asyncio.Task[Any]] = []
         self._last_frame_t = math.nan
@@ -212,6 +214,7 @@ class Supervisor:
                 sink_names=self._sink_names(),
             )
             self.publisher.start()
+            self._t_start = time.monotonic()
             self._tasks.append(asyncio.create_task(self._housekeeping(), name="housekeeping"))
             self.notifier.ready(self._status_text())
             self.watchdog.start()
@@ -352,20 +355,24 @@ class Supervisor:
             t_s=unix if math.isfinite(unix) else frame.t_mono,
         )
 
-    def _core_step(self, inp: FrameInput, t_mono: float) -> tuple[StepOutput, SyncResult, float]:
+    def _core_step(self, inp: FrameInput, t_mono: float) -> tuple[StepOutput, Batch | None, float]:
         t0 = time.perf_counter()
         out = self.nav.step(inp, timer=time.perf_counter)
-        sync = self.sync.sync(self.nav)
+        batch = self.sync.collect(self.nav)
         self.watchdog.beat("core")
-        return out, sync, (time.perf_counter() - t0) * 1e3
+        return out, batch, (time.perf_counter() - t0) * 1e3
 
     def _core_done(self, fut: Any) -> None:
         self._core_busy = False
         try:
-            out, sync, ms = fut.result()
+            out, batch, ms = fut.result()
         except Exception:  # a bug in the core: log it once per occurrence, keep the daemon alive
             log.exception("core step failed")
             return
+        if batch is not None:
+            loop = asyncio.get_running_loop()
+            wfut = loop.run_in_executor(self._writer_exec, self.sync.write, batch)
+            wfut.add_done_callback(lambda f: loop.call_soon_threadsafe(self._written, f))
         c = self.core
         c.out, c.steps = out, c.steps + 1
         c.t_mono = time.monotonic()
@@ -378,6 +385,14 @@ class Supervisor:
                 c.position_valid = True
                 c.relocalizations += 1
                 log.info("relocalized at node %d", out.node_id)
+
+    def _written(self, fut: Any) -> None:
+        """A batch was committed (or failed and queued): now its nodes may be reported."""
+        try:
+            sync: SyncResult = fut.result()
+        except Exception:
+            log.exception("map write failed")
+            return
         if sync.new_nodes or sync.moved_nodes:
             self._map_dirty = True
             if self.zenoh is not None:
@@ -413,7 +428,8 @@ class Supervisor:
             x = y = z = 0.0
             speed = 0.0
         unix = self.sky.unix_time(t_now)
-        valid = valid and not (self.degraded & (Degraded.NO_FIX | Degraded.AMBIGUOUS))
+        valid = valid and not (self.degraded & (Degraded.NO_FIX | Degraded.AMBIGUOUS
+                                                | Degraded.STARTING))
         return NavEstimate(
             t_mono=t_now,
             heading_rad=h,
@@ -457,7 +473,7 @@ class Supervisor:
             camera_ok=cam_ok,
             attitude_age_s=att_age,
             autopilot_ok=self.mav.link_ok if self.mav is not None else None,
-            map_store_ok=self.store is not None and not self.store.degraded,
+            map_store_ok=self.store is not None and self.sync.healthy and not self.store.degraded,
         )
 
     async def _housekeeping(self) -> None:
@@ -466,7 +482,7 @@ class Supervisor:
         while not self._stop.is_set():
             now = time.monotonic()
             self.watchdog.beat("loop")
-            self.degraded = self.health.evaluate(self._health_inputs(now))
+            self.degraded = self.health.evaluate(self._health_inputs(now), now - self._t_start)
             if self.mav_out is not None:
                 est = self._estimate(now)
                 with contextlib.suppress(Exception):
@@ -543,9 +559,12 @@ class Supervisor:
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await asyncio.wait_for(t, 0.5)
         self._core_exec.shutdown(wait=True)
+        self._writer_exec.shutdown(wait=True)
         if self.store is not None:
             try:
-                self.sync.sync(self.nav)
+                batch = self.sync.collect(self.nav)
+                if batch is not None:
+                    self.sync.write(batch)
                 self.store.flush()
             except Exception as exc:  # noqa: BLE001 - report, then close what can be closed
                 log.error("map store: final flush failed: %s", exc)

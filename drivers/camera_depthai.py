@@ -23,9 +23,9 @@ Timestamps: DepthAI stamps frames with the device clock mapped onto the host's `
 which on Linux is ``CLOCK_MONOTONIC``, the clock of ``time.monotonic()``.
 
 Replay without a device: ``replay=(left_video, right_video)`` builds a host-only pipeline of two
-DepthAI ``ReplayVideo`` nodes and a host-side ``Sync`` node instead (no rectification: the videos
-are taken to be rectified already). It exercises the same queue, pairing and conversion path; the
-end of the videos ends ``frames()``.
+DepthAI ``ReplayVideo`` nodes instead (no rectification: the videos are taken to be rectified
+already), whose frames are paired by sequence number on the host. It exercises the DepthAI host
+queues and the frame conversion without a device; the end of the videos ends ``frames()``.
 """
 
 from __future__ import annotations
@@ -133,6 +133,7 @@ class DepthAICamera(CameraSource):
         self._device: Any = None
         self._pipeline: Any = None
         self._queue: Any = None
+        self._replay_queues: list[Any] = []
 
     # -- opening -------------------------------------------------------------------------------
     def _probe(self) -> Any:
@@ -198,10 +199,8 @@ class DepthAICamera(CameraSource):
             if not path.is_file():
                 raise CameraError(f"replay video {path} does not exist")
         pipeline = dai.Pipeline(False)  # host only: no implicit device
-        sync = pipeline.create(dai.node.Sync)
-        sync.setRunOnHost(True)
-        sync.setSyncThreshold(_dt.timedelta(seconds=1.0 / (3.0 * self.fps)))
-        for path, key in zip(self.replay, ("left", "right"), strict=True):
+        queues = []
+        for path in self.replay:
             node = pipeline.create(dai.node.ReplayVideo)
             node.setReplayVideoFile(str(path))
             node.setOutFrameType(dai.ImgFrame.Type.GRAY8)
@@ -209,13 +208,36 @@ class DepthAICamera(CameraSource):
             node.setLoop(False)
             if self.width is not None and self.height is not None:
                 node.setSize(self.width, self.height)
-            node.out.link(sync.inputs[key])
-        self._queue = sync.out.createOutputQueue(maxSize=_QUEUE_SIZE, blocking=False)
+            # Blocking queues: a replay waits for the consumer instead of dropping frames. The
+            # two files' frames are paired by sequence number, not by Sync: the replay nodes
+            # stamp frames when they emit them, so their timestamps say nothing about pairing.
+            queues.append(node.out.createOutputQueue(maxSize=_QUEUE_SIZE, blocking=True))
+        self._replay_queues = queues
         try:
             pipeline.start()
         except Exception as exc:
             raise CameraError(f"cannot start the replay pipeline: {exc}") from exc
         self._pipeline = pipeline
+
+    def _read_replay(self) -> RawFrame | None:
+        """The next left/right pair of equal sequence number; None at the end of either video."""
+        timeout = _dt.timedelta(seconds=self.stall_timeout_s)
+        try:
+            left = self._replay_queues[0].get(timeout=timeout)
+            right = self._replay_queues[1].get(timeout=timeout)
+            while left is not None and right is not None:
+                ls, rs = left.getSequenceNum(), right.getSequenceNum()
+                if ls == rs:
+                    break
+                if ls < rs:
+                    left = self._replay_queues[0].get(timeout=timeout)
+                else:
+                    right = self._replay_queues[1].get(timeout=timeout)
+        except Exception:  # the queues close when the replay nodes reach the end
+            return None
+        if left is None or right is None:
+            return None
+        return self._pair(left, right)
 
     def _open_blocking(self) -> None:
         self._dai = import_depthai()
@@ -226,20 +248,21 @@ class DepthAICamera(CameraSource):
 
     # -- streaming -------------------------------------------------------------------------
     def _read_blocking(self) -> RawFrame | None:
+        if self.replay is not None:
+            return self._read_replay()
         dai = self._dai
         try:
             group = self._queue.get(timeout=_dt.timedelta(seconds=self.stall_timeout_s))
-        except Exception as exc:  # the queue is closed when the device goes away...
-            if self.replay is not None:
-                return None  # ...or, host-only, when the replay nodes reach the end
+        except Exception as exc:  # the queue is closed when the device goes away
             raise CameraLost(f"OAK device connection lost: {exc}") from exc
         if self._device is not None and self._device.isClosed():
             raise CameraLost("OAK device disconnected")
         if group is None or not isinstance(group, dai.MessageGroup):
-            if self.replay is not None:
-                return None
             raise CameraLost(f"OAK device sent no stereo pair for {self.stall_timeout_s:g} s")
-        left, right = group["left"], group["right"]
+        return self._pair(group["left"], group["right"])
+
+    def _pair(self, left: Any, right: Any) -> RawFrame:
+        """RawFrame of two DepthAI ImgFrames, stamped with the left frame's time."""
         t = left.getTimestamp().total_seconds()
         now = self._monotonic()
         if not (0.0 <= now - t < 10.0):
@@ -261,3 +284,4 @@ class DepthAICamera(CameraSource):
             except Exception as exc:  # closing a dead device may fail; it is closed either way
                 _LOG.debug("camera %s: error while closing: %s", self.name, exc)
         self._pipeline = self._device = self._queue = None
+        self._replay_queues = []

@@ -358,14 +358,12 @@ def test_depthai_host_replay_pairs_left_and_right(tmp_path: Path) -> None:
     )
     frames = asyncio.run(take(cam, 100, timeout=20))
     assert cam.state == STATE_ENDED
-    # Pairs are matched (left k with right k) and in order; the host Sync node may drop a
-    # pair it could not match, which then shows as a sequence gap.
-    assert len(frames) >= n - 2
-    assert cam.stats["frames"] + cam.stats["dropped"] <= n
+    # Every pair, matched (left k with right k), in order: a replay waits for its consumer.
+    assert len(frames) == n
+    assert cam.stats["dropped"] == 0
     now = time.monotonic()
-    for f in frames:
+    for k, f in enumerate(frames):
         assert f.right is not None and f.left.shape == (H, W) and f.left.dtype == np.uint8
-        k = round((float(f.left.mean()) - 30) / 30)
         assert abs(float(f.left.mean()) - (30 + 30 * k)) < 3
         assert abs(float(f.right.mean()) - (220 - 30 * k)) < 3
         assert 0 <= now - f.t_mono < 30  # on the host monotonic clock

@@ -11,8 +11,8 @@ below. The compass never guesses: a sample is VALID only when the root was chose
 
 Evidence, per sample, that picks a root without any prior ("data decisions"):
 
-* cost: the second minimum of the fit cost is clearly worse (``cost_ratio``/``min_cost_gap``, the
-  solver's own test). Off-zenith units see this asymmetry when the sun is well above the horizon.
+* cost: the second minimum of the fit cost is clearly worse (``separation_z``, the solver's own
+  test). Off-zenith units see this asymmetry when the sun is well above the horizon.
 * sun side: the sky is brighter on the sun's side. The per-unit intensities S0 are fitted with a
   first harmonic of the units' body azimuths; if the contrast is at least ``side_min_contrast``,
   the root that turns the bright side to within ``side_max_angle_rad`` of the sun's azimuth is
@@ -62,8 +62,10 @@ class CompassParams:
         civil twilight (the Rayleigh pattern persists) and rejects night (sun below -5 deg).
     min_units: fewest usable units for a fix.
     max_residual_rad: largest weighted rms misfit angle between measured and Rayleigh E-vectors.
-    cost_ratio, min_cost_gap: the solver's test that the cost alone rejects the second root.
+    separation_z: the solver's test that the cost alone rejects the second root (the cost gap
+        in standard deviations, see :func:`skynav.core.skylight.solve_heading`).
     phi_sigma_rad: AoP noise of a unit at DoP 1 (variance floor).
+    max_sigma_rad: largest accepted heading standard deviation.
     confirm_samples: agreeing data decisions needed to start a track without a prior.
     conflict_samples: consecutive data decisions against the track that drop it.
     continuity_window_s: the last VALID heading serves as a prior for this long.
@@ -79,9 +81,9 @@ class CompassParams:
     max_sun_alt_rad: float = 85.0 * _DEG
     min_units: int = 2
     max_residual_rad: float = 20.0 * _DEG
-    cost_ratio: float = 4.0
-    min_cost_gap: float = 1.0e-3
+    separation_z: float = 4.0
     phi_sigma_rad: float = 1.0 * _DEG
+    max_sigma_rad: float = 10.0 * _DEG
     confirm_samples: int = 3
     conflict_samples: int = 3
     continuity_window_s: float = 2.0
@@ -100,9 +102,9 @@ class CompassParams:
             "max_sun_alt_rad": (self.max_sun_alt_rad <= 0.5 * math.pi, "<= pi/2"),
             "min_units": (self.min_units >= 1, "integer >= 1"),
             "max_residual_rad": (0.0 < self.max_residual_rad <= 0.5 * math.pi, "(0, pi/2]"),
-            "cost_ratio": (self.cost_ratio >= 1.0, ">= 1"),
-            "min_cost_gap": (self.min_cost_gap >= 0.0, ">= 0"),
+            "separation_z": (self.separation_z > 0.0, "> 0"),
             "phi_sigma_rad": (self.phi_sigma_rad > 0.0, "> 0"),
+            "max_sigma_rad": (self.max_sigma_rad > 0.0, "> 0"),
             "confirm_samples": (self.confirm_samples >= 1, "integer >= 1"),
             "conflict_samples": (self.conflict_samples >= 1, "integer >= 1"),
             "continuity_window_s": (self.continuity_window_s >= 0.0, ">= 0 s"),
@@ -324,10 +326,13 @@ class SkyCompass:
         pitch: float, prior: float | None, sigma: float | None,
     ) -> tuple[float, float, int]:
         p = self.params
+        # Keywords, not positions: the solver's tuning arguments are named in its signature.
         return solve_heading(
             az, alt, phis, dops, self.d, self.r1, self.r2, self.unit_weights, roll, pitch,
-            prior, sigma, p.min_dop, p.min_sun_alt_rad, p.max_sun_alt_rad, p.min_units,
-            p.max_residual_rad, p.cost_ratio, p.min_cost_gap, p.phi_sigma_rad,
+            prior, sigma, min_dop=p.min_dop, min_sun_alt=p.min_sun_alt_rad,
+            max_sun_alt=p.max_sun_alt_rad, min_units=p.min_units,
+            max_residual=p.max_residual_rad, separation_z=p.separation_z,
+            phi_sigma=p.phi_sigma_rad, max_sigma=p.max_sigma_rad,
         )
 
     def _gate(self, dt: float, sigma: float) -> float:
