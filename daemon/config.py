@@ -72,26 +72,34 @@ def _str_list(v: Any) -> str | None:
 
 def _units(v: Any) -> str | None:
     accepted = (
-        "a list of tables {unit = int, azimuth_deg = number, elevation_deg = number, "
-        "rotation_deg = number (optional)}"
+        "a list of tables {unit = int 0..15, azimuth_deg, elevation_deg (-90..90), optional "
+        "rotation_deg, weight >= 0, offsets = [4 counts], gains = [4 factors > 0] in the analyser "
+        "order I0, I45, I90, I135}"
     )
-    if not isinstance(v, list):
+    if not isinstance(v, list) or not v:
         return accepted
+    allowed = {"unit", "azimuth_deg", "elevation_deg", "rotation_deg", "weight", "offsets", "gains"}
+    seen: set[int] = set()
     for u in v:
-        if not isinstance(u, dict) or set(u) - {
-            "unit",
-            "azimuth_deg",
-            "elevation_deg",
-            "rotation_deg",
-            "weight",
-        }:
+        if not isinstance(u, dict) or set(u) - allowed or not {"unit", "azimuth_deg",
+                                                                "elevation_deg"} <= set(u):
             return accepted
         if (
             _num(0, 15, integer=True)(u.get("unit"))
             or _num(-360, 360)(u.get("azimuth_deg"))
             or _num(-90, 90)(u.get("elevation_deg"))
+            or _num(-360, 360)(u.get("rotation_deg", 0.0))
+            or _num(0, 1000)(u.get("weight", 1.0))
+            or u["unit"] in seen
         ):
             return accepted
+        seen.add(u["unit"])
+        for key, lo in (("offsets", -1e6), ("gains", 1e-6)):
+            if key in u:
+                vals = u[key]
+                if not (isinstance(vals, list) and len(vals) == 4
+                        and all(_num(lo, 1e6)(x) is None for x in vals)):
+                    return accepted
     return None
 
 

@@ -14,7 +14,13 @@ from dataclasses import dataclass
 import numpy as np
 from skynav.drivers.samples import AttitudeSample, GnssFix, PolarizationSample, UtcTime
 
-from .core.compass import CompassParams, HeadingFix, SkyCompass
+from .core.compass import (
+    CompassParams,
+    HeadingFix,
+    SkyCompass,
+    calibrate_channels,
+    unit_intensities,
+)
 from .core.skylight import ring_mount, zenith_mount
 from .heading_filter import HeadingFilter
 
@@ -26,6 +32,9 @@ class UnitMount:
     elevation_deg: float
     rotation_deg: float = 0.0
     weight: float = 1.0
+    # photodiode calibration, analyser order I0, I45, I90, I135: I' = gain * (I - offset)
+    offsets: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    gains: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
 
 
 def mounts_from_config(units: list[dict[str, float]]) -> list[UnitMount]:
@@ -36,6 +45,8 @@ def mounts_from_config(units: list[dict[str, float]]) -> list[UnitMount]:
             float(u["elevation_deg"]),
             float(u.get("rotation_deg", 0.0)),
             float(u.get("weight", 1.0)),
+            tuple(float(x) for x in u.get("offsets", (0.0,) * 4)),  # type: ignore[arg-type]
+            tuple(float(x) for x in u.get("gains", (1.0,) * 4)),  # type: ignore[arg-type]
         )
         for u in units
     ]
@@ -81,7 +92,9 @@ class SkyPipeline:
         k = len(mounts)
         self._phis = np.full(k, np.nan)
         self._dops = np.full(k, np.nan)
-        self._s0 = np.full(k, np.nan)  # total intensity per unit (raw units only): sun-side cue
+        self._raw = np.full((k, 4), np.nan)  # raw counts I0, I45, I90, I135 ($PSKYR units)
+        self._offsets = np.array([m.offsets for m in mounts], dtype=np.float64)
+        self._gains = np.array([m.gains for m in mounts], dtype=np.float64)
         self._t_ms: int | None = None
         self._t_mono = math.nan
         self.gnss: GnssFix | None = None
@@ -121,11 +134,11 @@ class SkyPipeline:
             self._t_mono = s.t_mono
             self._phis[:] = np.nan
             self._dops[:] = np.nan
-            self._s0[:] = np.nan
+            self._raw[:] = np.nan
         self._phis[i] = s.aop_rad
         self._dops[i] = s.dop
         if s.raw is not None:
-            self._s0[i] = 0.5 * sum(s.raw)
+            self._raw[i] = s.raw
         if not np.isnan(self._phis).any():
             self._solve()
 
@@ -150,9 +163,13 @@ class SkyPipeline:
         h, var, valid, _ = self.filter.estimate(t)
         if valid:
             prior, prior_sigma = h, math.sqrt(var)
-        fix = self.compass.update(
-            unix, lat, lon, self._phis.copy(), self._dops.copy(), roll, pitch, prior, prior_sigma
-        )
+        phis, dops, s0 = self._phis.copy(), self._dops.copy(), None
+        if np.isfinite(self._raw).all():
+            # raw units: apply the photodiode calibration before the Stokes parameters, and give
+            # the compass the units' total intensities for the sun-side cue
+            phis, dops = calibrate_channels(self._raw, self._offsets, self._gains)
+            s0 = unit_intensities(self._raw, self._offsets, self._gains)
+        fix = self.compass.update(unix, lat, lon, phis, dops, roll, pitch, prior, prior_sigma, s0)
         self.last_fix = fix
         self.last_fix_t = t
         if fix.valid:

@@ -167,9 +167,13 @@ class SimRig:
             tr.heading_rad,
         )
 
-    def unit_mounts(self) -> list[dict[str, float]]:
-        """The simulated sensor's units as configuration entries ([skylight] units)."""
-        out: list[dict[str, float]] = []
+    def unit_mounts(self, calibrated: bool = True) -> list[dict[str, object]]:
+        """The simulated sensor's units as configuration entries ([skylight] units).
+
+        ``calibrated`` adds the sensor's factory calibration (per-channel dark offsets and gains, as a
+        vendor would ship them), which the simulated photodiodes really have.
+        """
+        out: list[dict[str, object]] = []
         k = 0
         if self.cfg.zenith_unit:
             out.append({"unit": 0, "azimuth_deg": 0.0, "elevation_deg": 90.0})
@@ -178,6 +182,10 @@ class SimRig:
             out.append(
                 {"unit": k + i, "azimuth_deg": az, "elevation_deg": self.cfg.ring_elevation_deg}
             )
+        if calibrated:
+            for j, u in enumerate(out):
+                u["offsets"] = [float(x) for x in self.sim.offsets[j]]
+                u["gains"] = [float(1.0 / g) for g in self.sim.gains[j]]
         return out
 
     # ------------------------------------------------------------------ lifecycle

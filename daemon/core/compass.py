@@ -73,6 +73,9 @@ class CompassParams:
         between samples when no gyro prior is given).
     use_sun_side: use the intensity cue (needs ``intensities`` in update).
     side_min_contrast: first-harmonic amplitude / mean intensity needed for the cue.
+    side_max_contrast: above this the fit is unphysical for a sky (beyond 1 the fitted
+        brightness goes negative somewhere: one unit dominates, e.g. a lamp or a glitch).
+    side_min_sun_alt_rad: the cue is used only with the sun at least this high.
     side_max_angle_rad: the chosen root must put the bright side this close to the sun azimuth.
     """
 
@@ -90,6 +93,8 @@ class CompassParams:
     continuity_rate_rad_s: float = 30.0 * _DEG
     use_sun_side: bool = True
     side_min_contrast: float = 0.1
+    side_max_contrast: float = 1.0
+    side_min_sun_alt_rad: float = 0.0
     side_max_angle_rad: float = 60.0 * _DEG
 
     def __post_init__(self) -> None:
@@ -110,6 +115,10 @@ class CompassParams:
             "continuity_window_s": (self.continuity_window_s >= 0.0, ">= 0 s"),
             "continuity_rate_rad_s": (self.continuity_rate_rad_s > 0.0, "> 0 rad/s"),
             "side_min_contrast": (self.side_min_contrast > 0.0, "> 0"),
+            "side_max_contrast": (
+                self.side_max_contrast > self.side_min_contrast, "> side_min_contrast"
+            ),
+            "side_min_sun_alt_rad": (abs(self.side_min_sun_alt_rad) < 0.5 * math.pi, "|.| < pi/2"),
             "side_max_angle_rad": (
                 0.0 < self.side_max_angle_rad < 0.5 * math.pi,
                 "(0, pi/2): the two roots must fall on opposite sides",
@@ -154,7 +163,11 @@ class HeadingFix:
 
 @njit(cache=True, nogil=True)
 def _calibrate_kernel(
-    raw: np.ndarray, offsets: np.ndarray, gains: np.ndarray, saturation: float
+    raw: np.ndarray,
+    offsets: np.ndarray,
+    gains: np.ndarray,
+    saturation: float,
+    max_pair_mismatch: float,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     k = raw.shape[0]
     phis = np.full(k, np.nan)
@@ -173,6 +186,11 @@ def _calibrate_kernel(
                 ok = False
             cal[j] = gains[i, j] * (x - offsets[i, j])
         total = 0.5 * (cal[0] + cal[1] + cal[2] + cal[3])
+        # Both analyser pairs measure S0: I0 + I90 = I45 + I135 for any light. A unit that breaks
+        # this badly is faulty in this sample (ADC overflow, a glitching channel) and says
+        # nothing, not even how bright the sky is.
+        if not abs(cal[0] + cal[2] - cal[1] - cal[3]) <= max_pair_mismatch * abs(total):
+            continue
         if math.isfinite(total):
             s0[i] = total
         if not ok or not total > 0.0:
@@ -192,27 +210,35 @@ def calibrate_channels(
     offsets: np.ndarray,
     gains: np.ndarray,
     saturation: float = math.inf,
+    max_pair_mismatch: float = math.inf,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Angle [rad, (-pi/2, pi/2], unit frame] and degree of polarization of K calibrated units.
 
     ``raw`` (K, 4) counts in analyser order [I0, I45, I90, I135]; each channel is corrected as
     I' = gain * (I - offset) with ``offsets`` and ``gains`` (K, 4), then S0 = sum(I') / 2,
     S1 = I0' - I90', S2 = I45' - I135', phi = atan2(S2, S1) / 2, DoP = hypot(S1, S2) / S0.
-    NaN for a unit with a channel that is not finite, <= 0 or >= ``saturation`` (raw counts), or
-    with S0 <= 0 after correction.
+    NaN for a unit with a channel that is not finite, <= 0 or >= ``saturation`` (raw counts),
+    with S0 <= 0 after correction, or whose pair sums disagree:
+    |(I0' + I90') - (I45' + I135')| > ``max_pair_mismatch`` * S0.
     """
     raw, offsets, gains = _as_k4(raw, offsets, gains)
-    phis, dops, _ = _calibrate_kernel(raw, offsets, gains, float(saturation))
+    phis, dops, _ = _calibrate_kernel(
+        raw, offsets, gains, float(saturation), float(max_pair_mismatch)
+    )
     return phis, dops
 
 
 def unit_intensities(
-    raw: np.ndarray, offsets: np.ndarray, gains: np.ndarray
+    raw: np.ndarray,
+    offsets: np.ndarray,
+    gains: np.ndarray,
+    max_pair_mismatch: float = math.inf,
 ) -> np.ndarray:
-    """Calibrated total intensity S0 (K,) of each unit (same units as the counts), saturated
-    channels included as they read (then a lower bound); NaN if a channel is not finite."""
+    """Calibrated total intensity S0 (K,) of each unit (same units as the counts). Saturated
+    channels count as they read (S0 is then a lower bound); NaN for a channel that is not finite
+    or a unit failing the pair check of :func:`calibrate_channels`."""
     raw, offsets, gains = _as_k4(raw, offsets, gains)
-    return _calibrate_kernel(raw, offsets, gains, math.inf)[2]
+    return _calibrate_kernel(raw, offsets, gains, math.inf, float(max_pair_mismatch))[2]
 
 
 def _as_k4(*arrays: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -388,11 +414,11 @@ class SkyCompass:
         # Data decisions (no prior): the cost, and the sun side.
         cost_psi, cost_var = (psi0, var0) if status == VALID else (math.nan, math.nan)
         side_psi, side_var = math.nan, math.nan
-        if p.use_sun_side and intensities is not None:
+        if p.use_sun_side and intensities is not None and alt >= p.side_min_sun_alt_rad:
             beta, contrast = sun_side_direction(
                 np.ascontiguousarray(intensities, dtype=np.float64), self.d, self.unit_weights
             )
-            if math.isfinite(beta) and contrast >= p.side_min_contrast:
+            if math.isfinite(beta) and p.side_min_contrast <= contrast <= p.side_max_contrast:
                 # The heading that turns the bright side to the sun; the root nearest to it is
                 # taken (sigma 0: the solver then always returns the nearer root) and kept only
                 # if it really puts the bright side near the sun.

@@ -39,6 +39,9 @@ from .skylight_calibration import ChannelCalibration, calibrate_recordings, dark
 from .skylight_sessions import SATURATION_COUNTS, Session, read_dataset
 
 FAILED_OFFSET_DEG = 20.0
+MAX_PAIR_MISMATCH = 0.3
+"""Pair-sum check of a unit's sample (see calibrate_channels): healthy units stay within about
+0.2 even uncalibrated, glitching channels (ADC overflow to 32768, jumps to ~10^4) are far off."""
 FALSE_VALID_DEG = 20.0
 NIGHT_SUN_DEG = -5.0
 LOG_COLUMNS = (
@@ -142,8 +145,10 @@ def evaluate_session(
         for i in range(rec.n_samples):
             t0 = time.perf_counter()
             raw = rec.raw[i]
-            phis, dops = calibrate_channels(raw, cal.offsets, cal.gains, SATURATION_COUNTS)
-            s0 = unit_intensities(raw, cal.offsets, cal.gains)
+            phis, dops = calibrate_channels(
+                raw, cal.offsets, cal.gains, SATURATION_COUNTS, MAX_PAIR_MISMATCH
+            )
+            s0 = unit_intensities(raw, cal.offsets, cal.gains, MAX_PAIR_MISMATCH)
             fix = compass.update(
                 float(rec.unix_time_s[i]), session.lat_deg, session.lon_deg, phis, dops, 0.0,
                 0.0, intensities=s0,
