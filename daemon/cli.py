@@ -126,6 +126,8 @@ def _format_summary(s: dict) -> str:
         f"  map: {s['nodes']} nodes, {s['edges']} edges, {s['templates']} templates, "
         f"{s['loop_closures']} loop closures; core step median {s['core_step_ms_median']:.2f} ms "
         f"({s['core_steps']} steps, {s['dropped_frames']} frames dropped)",
+        f"  node positions vs truth: rms {s['node_position_error_m_rms']:.2f} m, max "
+        f"{s['node_position_error_m_max']:.2f} m",
         f"  state at the end: {s['degraded_at_end']}",
         f"  map plot: {s['map_png']}",
     ]

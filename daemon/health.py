@@ -59,7 +59,7 @@ class Health:
         still coming up are reported as STARTING instead of being logged as faults."""
         d = self._conditions(h)
         if uptime_s < self.startup_grace_s and d != Degraded.NONE:
-            d = Degraded.STARTING | (d & (Degraded.MAP_STORE | Degraded.NO_FIX))
+            d = Degraded.STARTING | (d & Degraded.MAP_STORE)
         self._log_change(d)
         return d
 

@@ -95,6 +95,7 @@ def score(rig: SimRig, sup: Supervisor) -> dict[str, Any]:
         truth = rig.truth_at_mono(r.t_mono)
         errs.append(abs(math.degrees(math.remainder(yaw - truth.heading_rad, 2 * math.pi))))
     span = (odo[-1].t_mono - odo[0].t_mono) if len(odo) > 1 else 0.0
+    ate = node_errors(rig, sup)
     e = np.array(errs) if errs else np.array([math.nan])
     return {
         "odometry_messages": len(odo),
@@ -103,6 +104,8 @@ def score(rig: SimRig, sup: Supervisor) -> dict[str, Any]:
         "heading_error_deg_median": float(np.median(e)),
         "heading_error_deg_p95": float(np.percentile(e, 95)),
         "heading_error_deg_max": float(np.max(e)),
+        "node_position_error_m_rms": float(np.sqrt(np.mean(ate**2))) if ate.size else math.nan,
+        "node_position_error_m_max": float(np.max(ate)) if ate.size else math.nan,
         "nodes": sup.nav.map.n_nodes,
         "edges": sup.nav.map.n_edges,
         "templates": len(sup.nav.templates),
@@ -114,14 +117,30 @@ def score(rig: SimRig, sup: Supervisor) -> dict[str, Any]:
     }
 
 
+def node_errors(rig: SimRig, sup: Supervisor) -> np.ndarray:
+    """Distance (m) of every node from the true position at its creation time. The map's origin is
+    the rover's start, so the truth is taken relative to the start position."""
+    pos = sup.nav.map.positions()
+    created = sup.nav.map.to_arrays()["created_t"]
+    t0 = rig.sim.truth(0.0)
+    out = []
+    for p, unix in zip(pos, created, strict=True):
+        tr = rig.sim.truth(float(unix) - rig.cfg.start_unix_s)
+        out.append(math.hypot(p[0] - (tr.x_m - t0.x_m), p[1] - (tr.y_m - t0.y_m)))
+    return np.array(out)
+
+
 def plot_map(rig: SimRig, sup: Supervisor, path: Path) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    t = np.linspace(0.0, rig.sim.duration_s, 2000)
-    truth = np.array([(tr.x_m, tr.y_m) for tr in (rig.sim.truth(x) for x in t)])
+    created = sup.nav.map.to_arrays()["created_t"]
+    t_end = float(created.max()) - rig.cfg.start_unix_s if created.size else rig.sim.duration_s
+    t = np.linspace(0.0, max(t_end, 1.0), 2000)
+    t0 = rig.sim.truth(0.0)
+    truth = np.array([(tr.x_m - t0.x_m, tr.y_m - t0.y_m) for tr in (rig.sim.truth(x) for x in t)])
     pos = sup.nav.map.positions()
     edges = sup.nav.map.edges()
     fig, ax = plt.subplots(figsize=(6, 6), dpi=100)

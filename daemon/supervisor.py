@@ -85,11 +85,14 @@ class Supervisor:
         camera_factory: Callable[[], CameraSource | None],
         duration_s: float | None = None,
         on_status: Callable[[str], None] | None = None,
+        core_stall_s: float = CORE_STALL_S,
     ) -> None:
         self.cfg = cfg
+        self.core_stall_s = core_stall_s
         self.camera_factory = camera_factory
         self.duration_s = duration_s
         self.on_status = on_status
+        self.core_stall_s = core_stall_s
         self._stop = asyncio.Event()
         self.core = CoreState()
         self.health = Health(sky_timeout_s=float(cfg["publisher"]["max_propagation_s"]))
@@ -204,7 +207,7 @@ class Supervisor:
             await self._open_outputs()
             self._start_drivers()
             self.watchdog.register("loop", LOOP_STALL_S)
-            self.watchdog.register("core", CORE_STALL_S)
+            self.watchdog.register("core", self.core_stall_s)
             self.watchdog.beat("loop")
             self.watchdog.beat("core")
             self.publisher = FixedRatePublisher(
@@ -482,6 +485,9 @@ class Supervisor:
         while not self._stop.is_set():
             now = time.monotonic()
             self.watchdog.beat("loop")
+            if not self._core_busy:
+                # an idle core (no camera frames) is alive; only a step that never returns is stuck
+                self.watchdog.beat("core")
             self.degraded = self.health.evaluate(self._health_inputs(now), now - self._t_start)
             if self.mav_out is not None:
                 est = self._estimate(now)

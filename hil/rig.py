@@ -170,7 +170,8 @@ class SimRig:
     def unit_mounts(self, calibrated: bool = True) -> list[dict[str, object]]:
         """The simulated sensor's units as configuration entries ([skylight] units).
 
-        ``calibrated`` adds the sensor's factory calibration (per-channel dark offsets and gains, as a
+        ``calibrated`` adds the sensor's factory calibration (per-channel dark offsets and gains,
+        as a
         vendor would ship them), which the simulated photodiodes really have.
         """
         out: list[dict[str, object]] = []

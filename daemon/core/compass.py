@@ -30,7 +30,7 @@ Ambiguity rule, in order:
    VALID), and after ``conflict_samples`` such samples in a row the continuity lock is dropped.
 2. Without a usable prior, a data decision is trusted only after ``confirm_samples`` consecutive
    data decisions that agree with each other (each within the continuity gate of the previous
-   one). Before that the sample is AMBIGUOUS. This is the restart rule: one fit flipped by a
+   one, a gate never wider than pi/4). Before that the sample is AMBIGUOUS. This is the restart rule: one fit flipped by a
    model error, a bright cloud or a reflection cannot start a wrong track by itself.
 """
 
@@ -362,9 +362,11 @@ class SkyCompass:
         )
 
     def _gate(self, dt: float, sigma: float) -> float:
-        """Largest plausible heading change [rad] over dt seconds (3 sigma + turn allowance)."""
+        """Largest heading change [rad] over dt seconds that still counts as agreement: 3 sigma
+        with the turn allowance, capped at pi/4 so that the partner root (about pi away) can
+        never agree, however long the gap."""
         rate = self.params.continuity_rate_rad_s
-        return 3.0 * math.sqrt(sigma * sigma + (rate * dt) ** 2)
+        return min(3.0 * math.sqrt(sigma * sigma + (rate * dt) ** 2), 0.25 * math.pi)
 
     def _fix(
         self, psi: float, var: float, status: int, az: float, alt: float, n: int, by: str

@@ -12,14 +12,15 @@ of daytime counts are NOT used as offsets for that reason: they measure the sky,
 
 Relative gains, per unit, from two sky-independent identities:
 
-1. Pair balance. For ideal analysers I0 + I90 = I45 + I135 = S0 in every sample, whatever the sky.
-   The median ratio r = (I0 + I90) / (I45 + I135) over unsaturated samples gives the gain of
-   the (0, 90) pair relative to the (45, 135) pair; the pairs are scaled by 1/sqrt(r), sqrt(r).
-2. Spin symmetry. Over a full turn on the spot, the sky is mirror-symmetric about the solar
+1. Spin symmetry. Over a full turn on the spot, the sky is mirror-symmetric about the solar
    meridian, which flips the sign of the AoP, so the orientation-averaged I45 and I135 are equal
    (whereas I0 and I90 are not: a high sun makes every E-vector on the ring horizontal). The
    samples are averaged in 10-deg yaw bins first so that the static parts of a recording do not
    weigh more than the turn. This fixes the gain ratio inside the (45, 135) pair.
+2. Pair balance. For ideal analysers I0 + I90 = I45 + I135 = S0 in every sample, whatever the sky.
+   After step 1, the median ratio r = (I0 + I90) / (I45 + I135) over unsaturated samples gives
+   the gain of the (0, 90) pair relative to the (45, 135) pair; the pairs are scaled by
+   1/sqrt(r) and sqrt(r).
 
 The gain ratio inside the (0, 90) pair has no such identity and is left at 1. A fitted gain
 outside [0.5, 2] (a stuck or dead channel) is not trusted: that unit keeps gains of 1.
@@ -86,12 +87,6 @@ def fit_unit_gains(
     x = raw[ok] - offsets[None, :]
     if x.shape[0] < MIN_SAMPLES or np.any(x.sum(axis=1) <= 0.0):
         return None
-    den = x[:, 1] + x[:, 3]
-    num = x[:, 0] + x[:, 2]
-    good = den > 0.0
-    if not np.any(good):
-        return None
-    r = float(np.median(num[good] / den[good]))
     bins = np.floor(np.mod(yaw[ok], 360.0) / YAW_BIN_DEG).astype(int)
     means = [x[bins == b].mean(axis=0) for b in np.unique(bins)]
     # Saturated samples (facing the sun) are left out; they lie symmetrically about the solar
@@ -99,9 +94,19 @@ def fit_unit_gains(
     if len(means) < int(180.0 / YAW_BIN_DEG):
         return None
     m = np.mean(means, axis=0)
-    if not (r > 0.0 and m[1] > 0.0 and m[3] > 0.0):
+    if not (m[1] > 0.0 and m[3] > 0.0):
         return None
+    # 45/135 first (spin symmetry), so that the pair ratio below is taken on balanced pairs and
+    # is then the same in every sample.
     q = math.sqrt(m[3] / m[1])
+    num = x[:, 0] + x[:, 2]
+    den = q * x[:, 1] + x[:, 3] / q
+    good = den > 0.0
+    if not np.any(good):
+        return None
+    r = float(np.median(num[good] / den[good]))
+    if not r > 0.0:
+        return None
     pair = math.sqrt(r)
     gains = np.array([1.0 / pair, pair * q, 1.0 / pair, pair / q])
     gains /= math.exp(np.mean(np.log(gains)))

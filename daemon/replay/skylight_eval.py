@@ -268,10 +268,9 @@ def run_skylight(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     params = params if params is not None else CompassParams()
-    sessions, skip = read_dataset(dataset, skip_bad=skip_bad, max_rows=max_rows)
-    if session_names is not None:
-        wanted = set(session_names)
-        sessions = [s for s in sessions if s.path.name in wanted or s.name in wanted]
+    sessions, skip = read_dataset(
+        dataset, skip_bad=skip_bad, session_names=session_names, max_rows=max_rows
+    )
     offsets, n_night = night_offsets(sessions) if calibrate else (None, 0)
 
     iterator = sessions

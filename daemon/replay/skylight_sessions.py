@@ -356,16 +356,22 @@ def session_folders(dataset: str | Path) -> list[Path]:
 def read_dataset(
     dataset: str | Path,
     skip_bad: bool = False,
+    session_names: Iterable[str] | None = None,
     **kwargs: object,
 ) -> tuple[list[Session], SkipCounter]:
     """Read every session of a dataset (see :func:`read_session` for ``kwargs``).
 
-    Returns the sessions and the skip counter (with ``skip_bad`` a bad session, recording or row
-    is counted and left out instead of raising).
+    ``session_names`` keeps only the session folders of those names (None = all). Returns the
+    sessions and the skip counter (with ``skip_bad`` a bad session, recording or row is counted
+    and left out instead of raising).
     """
     skip = SkipCounter(skip_bad)
     sessions = []
-    for folder in session_folders(dataset):
+    folders = session_folders(dataset)
+    if session_names is not None:
+        wanted = set(session_names)
+        folders = [f for f in folders if f.name in wanted]
+    for folder in folders:
         try:
             sessions.append(read_session(folder, skip, **kwargs))  # type: ignore[arg-type]
         except DatasetError as err:
