@@ -1,0 +1,393 @@
+"""HIL scenarios: the real daemon process against the simulated rover (``pytest -m hil``).
+
+One daemon serves the non-destructive scenarios in file order (nominal, clouds, sensor faults,
+autopilot loss, camera loss, UTC jump); each first waits for the daemon to be fully healthy again,
+so a failed recovery shows up in the scenario that caused it. SIGKILL/restart and disk full get
+their own daemon. Every scenario prints its figures (``pytest -m hil -s`` shows them); docs/hil.md
+holds the fault matrix.
+
+Pass criteria come from the design, not from these runs: 1 deg p95 for the heading under a clear
+sky (the task's target), 50 Hz +- 5 % publishing, and "never a guessed heading as valid": no
+ODOMETRY later than ``publisher.max_propagation_s`` (2 s) after the sky or the sensor went away.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from skynav.estimates import Degraded
+from skynav.outputs import payloads
+
+from .rover_sim import CloudEpisode, SimConfig
+from .scenarios import (
+    HilRun,
+    fill_filesystem,
+    map_file_nodes,
+    move_away,
+    percentile,
+    tiny_tmpfs,
+    wait_for,
+)
+
+pytestmark = pytest.mark.hil
+
+MAX_PROPAGATION_S = 2.0  # publisher.max_propagation_s default: the gyro may carry the heading
+HEARTBEAT_PERIOD_S = 1.0
+CLEAR_SKY_P95_DEG = 1.0  # target of the task for the heading the autopilot receives
+RATE_HZ = 50.0
+
+
+def numba_cache() -> Path:
+    """A compiled-kernel cache shared by every daemon of every run (a cold compile takes over a
+    minute on two cores); SKYNAV_HIL_NUMBA_CACHE overrides it."""
+    default = Path(tempfile.gettempdir()) / "skynav-hil-numba-cache"
+    path = Path(os.environ.get("SKYNAV_HIL_NUMBA_CACHE", default))
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def sim_config(**kw) -> SimConfig:
+    base = dict(seed=3, laps=20, side_m=20.0, lap_offset_m=0.05)
+    base.update(kw)
+    return SimConfig(**base)
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    r = HilRun(
+        tmp_path_factory.mktemp("hil-shared"),
+        sim_config(),
+        numba_cache(),
+        frames_wall_s=420.0,
+    )
+    r.start(ready_timeout_s=240.0)
+    print(f"\n[setup] daemon pid {r.daemon.pid}, camera lag {r.camera_lag_s:.1f} s (sim)")
+    yield r
+    r.stop()
+    log = r.log_text()
+    assert "Traceback" not in log, log[-3000:]
+
+
+def healthy_first(run: HilRun) -> None:
+    waited = run.wait_healthy(60.0)
+    assert waited is not None, f"daemon not healthy before the scenario: {run.current_mode()!r}"
+    assert run.daemon.alive()
+
+
+def fusable_after(run: HilRun, t0: float, t1: float) -> list:
+    """ODOMETRY (fusable by definition: the daemon sends only valid headings) in [t0, t1)."""
+    return run.odometry(since=t0, until=t1)
+
+
+# --------------------------------------------------------------------------------------- nominal
+def test_nominal_heading_rate_and_zenoh(run: HilRun) -> None:
+    healthy_first(run)
+    t0 = time.monotonic()
+    time.sleep(15.0)
+    t1 = time.monotonic()
+    err = run.heading_errors_deg(t0, t1)
+    sigma = run.yaw_sigma_deg(t0, t1)
+    rate = run.odometry_rate_hz(t0, t1)
+    gap = run.max_odometry_gap_s(t0, t1)
+    heading = [payloads.decode_heading(p) for t, p in run.probe.leaf("heading") if t0 <= t < t1]
+    pose = [payloads.decode_pose(p) for t, p in run.probe.leaf("pose") if t0 <= t < t1]
+    status = run.status_messages(t0)
+    print(
+        f"\n[nominal] {len(err)} ODOMETRY, {rate:.2f} Hz (max gap {gap * 1e3:.0f} ms); heading "
+        f"error median {np.median(err):.3f} deg, p95 {percentile(err, 95):.3f} deg, max "
+        f"{err.max():.3f} deg; declared sigma median {np.median(sigma):.3f} deg; zenoh "
+        f"{len(heading)} heading, {len(pose)} pose, {len(status)} status"
+    )
+    assert percentile(err, 95) <= CLEAR_SKY_P95_DEG
+    assert abs(rate - RATE_HZ) <= 0.05 * RATE_HZ
+    assert all(d == Degraded.NONE for d in run.modes_between(t0, t1))
+    # Zenoh: heading and pose at the fixed rate, valid, and the same heading as MAVLink
+    span = t1 - t0
+    assert len(heading) >= 0.9 * RATE_HZ * span and len(pose) >= 0.9 * RATE_HZ * span
+    assert all(h.heading_valid for h in heading)
+    assert all(p.heading_valid and math.isfinite(p.x_m) for p in pose)
+    z_err = [
+        math.degrees(abs(math.remainder(h.heading_rad - run.rig.truth_at_mono(t).heading_rad,
+                                        2 * math.pi)))
+        for (t, _), h in zip(
+            [(t, p) for t, p in run.probe.leaf("heading") if t0 <= t < t1], heading, strict=True
+        )
+    ]
+    print(f"[nominal] zenoh heading error p95 {percentile(z_err, 95):.3f} deg")
+    assert percentile(z_err, 95) <= CLEAR_SKY_P95_DEG
+    assert status and all(s.degraded == Degraded.NONE for _, s in status)
+
+
+# --------------------------------------------------------------------------------------- clouds
+def test_clouds_invalidate_then_recover(run: HilRun) -> None:
+    healthy_first(run)
+    clear_sigma = np.median(run.yaw_sigma_deg(since=time.monotonic() - 5.0))
+    sf = run.speed_factor
+    t_on = time.monotonic()
+    s_on = run.rig.clock.now()
+    # an overcast sky from now for 10 s: DoP x 0.05 (0.035, below skylight.min_dop = 0.05)
+    run.rig.sim.cfg.clouds = (CloudEpisode(s_on, s_on + 10.0 * sf, 0.05),)
+    detect = run.wait_mode(lambda d: bool(d & Degraded.NO_SKY), t_on, 10.0)
+    wait_for(lambda: time.monotonic() > t_on + 10.0, 11.0)
+    t_off = t_on + 10.0
+    recover = run.wait_mode(lambda d: d == Degraded.NONE, t_off, 20.0)
+    first_odo = run.first_odometry_after(t_off, 20.0)
+    run.rig.sim.cfg.clouds = ()
+    during = fusable_after(run, t_on, t_off)
+    late = fusable_after(run, t_on + MAX_PROPAGATION_S + 0.2, t_off)
+    sig_during = run.yaw_sigma_deg(t_on, t_off)
+    t_end = time.monotonic()
+    time.sleep(3.0)
+    err_after = run.heading_errors_deg(t_end, time.monotonic())
+    print(
+        f"\n[clouds] no_sky detected after {detect} s; {len(during)} ODOMETRY under cloud, "
+        f"{len(late)} later than {MAX_PROPAGATION_S} s; declared sigma clear {clear_sigma:.2f} "
+        f"deg, under cloud max {sig_during.max() if sig_during.size else math.nan:.2f} deg; "
+        f"heartbeat ok {recover} s and first ODOMETRY {first_odo} s after the sky cleared; "
+        f"error after p95 {percentile(err_after, 95):.3f} deg"
+    )
+    assert detect is not None and detect <= MAX_PROPAGATION_S + 2 * HEARTBEAT_PERIOD_S
+    assert not late, "ODOMETRY sent while the heading had no sky for longer than allowed"
+    if sig_during.size:  # the propagated heading must say it is getting worse
+        assert sig_during.max() > clear_sigma
+    assert recover is not None and first_odo is not None and first_odo <= 5.0
+    assert percentile(err_after, 95) <= CLEAR_SKY_P95_DEG
+
+
+# --------------------------------------------------------------------------------------- sensor
+def _sensor_outage(run: HilRun, name: str, begin, end, hold_s: float = 5.0) -> None:
+    healthy_first(run)
+    t_on = time.monotonic()
+    begin()
+    detect = run.wait_mode(lambda d: bool(d & Degraded.NO_SENSOR), t_on, hold_s + 5.0)
+    wait_for(lambda: time.monotonic() > t_on + hold_s, hold_s + 1.0)
+    t_off = time.monotonic()
+    end()
+    late = fusable_after(run, t_on + MAX_PROPAGATION_S + 0.2, t_off)
+    recover = run.wait_mode(lambda d: d == Degraded.NONE, t_off, 40.0)
+    first_odo = run.first_odometry_after(t_off, 40.0)
+    t_end = time.monotonic()
+    time.sleep(2.0)
+    err_after = run.heading_errors_deg(t_end, time.monotonic())
+    print(
+        f"\n[{name}] no_sensor detected after {detect} s; {len(late)} ODOMETRY later than "
+        f"{MAX_PROPAGATION_S} s into the outage; recovery: heartbeat ok {recover} s, first "
+        f"ODOMETRY {first_odo} s after the fault ended; error after p95 "
+        f"{percentile(err_after, 95):.3f} deg"
+    )
+    assert run.daemon.alive()
+    assert detect is not None
+    assert not late
+    assert recover is not None and first_odo is not None
+    assert percentile(err_after, 95) <= CLEAR_SKY_P95_DEG
+
+
+def test_sensor_unplug_and_replug(run: HilRun) -> None:
+    s = run.rig.sensor
+    _sensor_outage(run, "unplug", s.unplug, s.plug)
+
+
+def test_sensor_stalled_line(run: HilRun) -> None:
+    s = run.rig.sensor
+    _sensor_outage(run, "stall", s.stalled.set, s.stalled.clear)
+
+
+def test_sensor_garbage_burst(run: HilRun) -> None:
+    healthy_first(run)
+    t0 = time.monotonic()
+    for _ in range(20):  # 40 kB of noise interleaved with the real sentences over 4 s
+        run.rig.sensor.garbage(2000)
+        time.sleep(0.2)
+    t1 = time.monotonic()
+    time.sleep(1.0)
+    err = run.heading_errors_deg(t0, time.monotonic())
+    modes = run.modes_between(t0, time.monotonic())
+    rate = run.odometry_rate_hz(t0, t1)
+    print(
+        f"\n[garbage] {run.rig.sensor.garbage_bytes_written} garbage bytes so far; ODOMETRY "
+        f"{rate:.1f} Hz during the burst; error p95 {percentile(err, 95):.3f} deg, max "
+        f"{err.max():.3f} deg; modes {sorted({d.describe() for d in modes})}"
+    )
+    assert run.daemon.alive()
+    assert percentile(err, 95) <= CLEAR_SKY_P95_DEG and err.max() < 5.0
+    assert rate >= 0.9 * RATE_HZ
+
+
+# --------------------------------------------------------------------------------------- autopilot
+def test_autopilot_loss(run: HilRun) -> None:
+    healthy_first(run)
+    t_on = time.monotonic()
+    run.rig.fake_autopilot.silent.set()
+    detect = run.wait_mode(lambda d: bool(d & Degraded.AUTOPILOT_LOST), t_on, 10.0)
+    wait_for(lambda: time.monotonic() > t_on + 8.0, 9.0)
+    t_off = time.monotonic()
+    modes = {d.describe() for d in run.modes_between(t_on, t_off)}
+    err_during = run.heading_errors_deg(t_on, t_off)
+    run.rig.fake_autopilot.silent.clear()
+    recover = run.wait_mode(lambda d: d == Degraded.NONE, t_off, 20.0)
+    print(
+        f"\n[autopilot] autopilot_lost detected after {detect} s; modes {sorted(modes)}; "
+        f"heading (sky only, no gyro) error during p95 {percentile(err_during, 95):.3f} deg; "
+        f"heartbeat ok {recover} s after the autopilot returned"
+    )
+    assert run.daemon.alive()
+    assert detect is not None and detect <= 3.0 + 2 * HEARTBEAT_PERIOD_S  # link_timeout_s = 3
+    assert recover is not None and recover <= 5.0
+    # the heading is absolute: the sky alone still gives it while the autopilot is silent
+    assert percentile(err_during, 95) <= 2 * CLEAR_SKY_P95_DEG
+
+
+# --------------------------------------------------------------------------------------- camera
+def test_camera_loss(run: HilRun) -> None:
+    healthy_first(run)
+    t_on = time.monotonic()
+    hidden = move_away(run.frames_dir)
+    detect = run.wait_mode(lambda d: bool(d & Degraded.NO_CAMERA), t_on, 10.0)
+    wait_for(lambda: time.monotonic() > t_on + 5.0, 6.0)
+    t_off = time.monotonic()
+    err_during = run.heading_errors_deg(t_on, t_off)
+    hidden.rename(run.frames_dir)
+    recover = run.wait_mode(lambda d: d == Degraded.NONE, t_off, 30.0)
+    print(
+        f"\n[camera] no_camera detected after {detect} s; heading error during p95 "
+        f"{percentile(err_during, 95):.3f} deg; heartbeat ok {recover} s after the recording "
+        f"came back"
+    )
+    assert run.daemon.alive()
+    assert detect is not None
+    assert percentile(err_during, 95) <= CLEAR_SKY_P95_DEG  # the heading does not need the camera
+    assert recover is not None
+
+
+# --------------------------------------------------------------------------------------- UTC jump
+def test_autopilot_utc_jump(run: HilRun) -> None:
+    """The host's wall clock cannot be stepped for one process (CLOCK_REALTIME is global and
+    time namespaces do not cover it), and the daemon times everything with CLOCK_MONOTONIC. The
+    wall-clock time it *does* depend on is UTC from the autopilot (SYSTEM_TIME, GPS_RAW_INT): the
+    sun's azimuth comes from it. This scenario steps that clock by +1 h for 8 s, then back."""
+    healthy_first(run)
+    fa = run.rig.fake_autopilot
+    honest = fa.truth
+    jump_s = 3600.0
+
+    def jumped():
+        tr = honest()
+        return None if tr is None else dataclasses.replace(tr, unix_time_s=tr.unix_time_s + jump_s)
+
+    t_on = time.monotonic()
+    fa.truth = jumped
+    try:
+        time.sleep(8.0)
+    finally:
+        fa.truth = honest
+    t_off = time.monotonic()
+    err_during = run.heading_errors_deg(t_on, t_off)
+    modes = {d.describe() for d in run.modes_between(t_on, t_off)}
+    ok_after = None
+    deadline = t_off + 30.0
+    while time.monotonic() < deadline:
+        time.sleep(0.5)
+        e = run.heading_errors_deg(time.monotonic() - 1.0, time.monotonic())
+        if e.size and percentile(e, 95) <= CLEAR_SKY_P95_DEG:
+            ok_after = time.monotonic() - t_off
+            break
+    print(
+        f"\n[utc jump +{jump_s:.0f} s] {len(err_during)} ODOMETRY during the jump, error median "
+        f"{np.median(err_during) if err_during.size else math.nan:.2f} deg, max "
+        f"{err_during.max() if err_during.size else math.nan:.2f} deg; modes {sorted(modes)}; "
+        f"heading back within {CLEAR_SKY_P95_DEG} deg {ok_after} s after the time came back"
+    )
+    assert run.daemon.alive()
+    assert ok_after is not None
+
+
+# --------------------------------------------------------------------------------------- SIGKILL
+def test_sigkill_and_restart_keeps_reported_nodes(tmp_path: Path) -> None:
+    with HilRun(tmp_path, sim_config(), numba_cache(), frames_wall_s=90.0) as r:
+        wait_for(lambda: len(r.probe.leaf("nodes")) >= 20, 30.0)
+        time.sleep(3.0)
+        reported = {
+            payloads.decode_node(p).node.node_id: payloads.decode_node(p)
+            for _, p in r.probe.leaf("nodes")
+        }
+        t_kill = time.monotonic()
+        r.daemon.kill()
+        on_disk = map_file_nodes(r.map_path)
+        missing = sorted(set(reported) - set(on_disk))
+        print(
+            f"\n[sigkill] {len(reported)} nodes reported on Zenoh before the kill, {len(on_disk)} "
+            f"in the map file after it; missing {missing[:10]}"
+        )
+        assert not missing
+        for i, msg in reported.items():  # the reported position is the stored one (or moved later)
+            if msg.event == payloads.NodeEvent.CREATED:
+                x, y = on_disk[i]
+                assert math.isfinite(x) and math.isfinite(y)
+        # restart on the same map: the daemon loads it and continues
+        r.probe.close()
+        r.probe = None
+        offset = len(r.log_text())
+        r.start_daemon(ready_timeout_s=120.0)
+        restart_s = r.t_ready - t_kill
+        log = r.log_text()[offset:]
+        assert f"loaded: {len(on_disk)} nodes" in log, log[-2000:]
+        wait_for(lambda: len(r.probe.leaf("nodes")) >= 5, 30.0)
+        new_ids = [payloads.decode_node(p).node.node_id for _, p in r.probe.leaf("nodes")]
+        created = [i for i in new_ids if i >= len(on_disk)]
+        print(
+            f"[sigkill] restarted and fusable again {restart_s:.1f} s after the kill; "
+            f"{len(new_ids)} node events after restart, new ids from {min(created, default=None)}"
+        )
+        assert all(i >= len(on_disk) for i in created)
+        assert r.odometry(since=r.t_ready)
+
+
+# --------------------------------------------------------------------------------------- disk full
+def test_map_store_disk_full(tmp_path: Path) -> None:
+    mount = tmp_path / "mapfs"
+    try:
+        fs = tiny_tmpfs(mount, 2048)
+        fs.__enter__()
+    except OSError as exc:
+        pytest.skip(f"disk-full scenario needs a tmpfs mount (root): {exc}")
+    try:
+        with HilRun(
+            tmp_path / "run", sim_config(), numba_cache(), frames_wall_s=90.0,
+            map_path=mount / "map.sqlite",
+        ) as r:
+            healthy_first(r)
+            t_on = time.monotonic()
+            filler = fill_filesystem(mount)
+            detect = r.wait_mode(lambda d: bool(d & Degraded.MAP_STORE), t_on, 20.0)
+            time.sleep(3.0)
+            modes = {d.describe() for d in r.modes_between(t_on, time.monotonic())}
+            err_during = r.heading_errors_deg(t_on, time.monotonic())
+            t_off = time.monotonic()
+            filler.unlink()
+            recover = r.wait_mode(lambda d: not (d & Degraded.MAP_STORE), t_off, 30.0)
+            time.sleep(2.0)
+            reported = {payloads.decode_node(p).node.node_id for _, p in r.probe.leaf("nodes")}
+            status = r.status_messages(time.monotonic() - 1.5)
+            nodes_in_memory = status[-1][1].counters["nodes"] if status else -1
+            code = r.daemon.terminate()
+            on_disk = map_file_nodes(r.map_path)
+        print(
+            f"\n[disk full] map_store detected after {detect} s; modes {sorted(modes)}; heading "
+            f"error during p95 {percentile(err_during, 95):.3f} deg; cleared {recover} s after "
+            f"space was freed; {len(reported)} nodes reported, {nodes_in_memory} in memory, "
+            f"{len(on_disk)} in the file after a clean stop (exit {code})"
+        )
+        assert detect is not None
+        assert recover is not None
+        assert not (reported - set(on_disk))
+        assert len(on_disk) >= nodes_in_memory > 0
+        assert percentile(err_during, 95) <= CLEAR_SKY_P95_DEG
+    finally:
+        fs.__exit__(None, None, None)
