@@ -1,4 +1,4 @@
-"""The daemon as a whole: the command line, systemd notification and watchdog, and the simulated
+"""The daemon as a whole: command line, systemd notification and watchdog, the simulated run.
 run.
 
 The supervisor runs in-process against the real simulators (a pty speaking the serial protocol, a
