@@ -51,6 +51,8 @@ log = logging.getLogger("skynav.supervisor")
 CORE_STALL_S = 5.0  # a core step older than this stops the watchdog pings
 LOOP_STALL_S = 2.0
 GNSS_SPEED_MAX_AGE_S = 1.0
+MIN_PLAUSIBLE_UNIX_S = 1_577_836_800.0  # 2020-01-01: anything earlier is a boot clock
+UTC_JUMP_S = 2.0
 
 
 class StartupError(RuntimeError):
@@ -118,6 +120,8 @@ class Supervisor:
         self.camera: CameraSource | None = None
         self.sensor: SkylightSerialDriver | None = None
         self.exit_code = 0
+        self.utc_jumps = 0
+        self._bad_time_logged = False
 
     # ------------------------------------------------------------------ building
     def _build_core(self) -> None:
@@ -314,6 +318,20 @@ class Supervisor:
         self.sky.gnss = fix
 
     def _on_time(self, t: UtcTime) -> None:
+        if t.unix_time_s < MIN_PLAUSIBLE_UNIX_S:
+            # an autopilot without a GNSS time reports its boot clock: the sun would be wrong
+            if not self._bad_time_logged:
+                log.warning("UTC from %s is %.0f s (before 2020): ignored until it is set",
+                            t.source, t.unix_time_s)
+                self._bad_time_logged = True
+            return
+        if self.utc is not None:
+            jump = t.unix_time_s - (self.utc.unix_time_s + (t.t_mono - self.utc.t_mono))
+            if abs(jump) > UTC_JUMP_S:
+                # the wall clock stepped (GNSS lock, operator): follow it; rates and intervals use
+                # the monotonic clock and are unaffected
+                log.warning("UTC time jumped by %+.1f s (%s)", jump, t.source)
+                self.utc_jumps += 1
         self.utc = t
         self.sky.utc = t
 
@@ -538,6 +556,7 @@ class Supervisor:
             "edges": self.nav.map.n_edges,
             "templates": len(self.nav.templates),
             "loops": self.core.loops,
+            "utc_jumps": self.utc_jumps,
         }
         if self.sensor is not None:
             for k, v in self.sensor.stats.items():

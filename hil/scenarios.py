@@ -312,14 +312,17 @@ class HilRun:
         return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""
 
     def stop(self) -> None:
+        # The rig first, while the daemon still drains the pty: the fake sensor writes to a
+        # blocking pty master under its lock, so with no reader a full buffer would block it, and
+        # its unplug() forever (see docs/hil.md, known issues).
+        with contextlib.suppress(Exception):
+            self.rig.stop()
         for d in self._daemons:
             with contextlib.suppress(Exception):
                 d.terminate()
         if self.probe is not None:
             self.probe.close()
             self.probe = None
-        with contextlib.suppress(Exception):
-            self.rig.stop()
 
     def __enter__(self) -> HilRun:
         return self.start()
@@ -347,8 +350,9 @@ class HilRun:
 
     def heading_errors_deg(self, since: float = -math.inf, until: float = math.inf) -> np.ndarray:
         """|ODOMETRY yaw - true heading at arrival| (deg) for messages in [since, until)."""
+        truth = self.rig.truth_at_mono
         errs = [
-            angle_error_deg(yaw_from_quaternion(r.msg.q), self.rig.truth_at_mono(r.t_mono).heading_rad)
+            angle_error_deg(yaw_from_quaternion(r.msg.q), truth(r.t_mono).heading_rad)
             for r in self.odometry(since, until)
         ]
         return np.asarray(errs, dtype=float)
@@ -447,10 +451,9 @@ def fill_filesystem(folder: Path) -> Path:
     """Write a file until the filesystem holding ``folder`` is full (ENOSPC); returns the file."""
     filler = folder / "filler.bin"
     chunk = b"\0" * 4096
-    with filler.open("wb", buffering=0) as f:
-        with contextlib.suppress(OSError):
-            while True:
-                f.write(chunk)
+    with filler.open("wb", buffering=0) as f, contextlib.suppress(OSError):
+        while True:
+            f.write(chunk)
     return filler
 
 

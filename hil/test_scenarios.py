@@ -230,18 +230,23 @@ def test_autopilot_loss(run: HilRun) -> None:
     t_off = time.monotonic()
     modes = {d.describe() for d in run.modes_between(t_on, t_off)}
     err_during = run.heading_errors_deg(t_on, t_off)
+    sig_during = run.yaw_sigma_deg(t_on, t_off)
     run.rig.fake_autopilot.silent.clear()
     recover = run.wait_mode(lambda d: d == Degraded.NONE, t_off, 20.0)
     print(
         f"\n[autopilot] autopilot_lost detected after {detect} s; modes {sorted(modes)}; "
-        f"heading (sky only, no gyro) error during p95 {percentile(err_during, 95):.3f} deg; "
-        f"heartbeat ok {recover} s after the autopilot returned"
+        f"heading (sky only, no gyro, stale tilt) error during p95 "
+        f"{percentile(err_during, 95):.3f} deg, max {err_during.max():.3f} deg, declared sigma "
+        f"median {np.median(sig_during):.3f} deg; p95 of error/sigma "
+        f"{percentile(err_during / sig_during, 95):.2f}; heartbeat ok {recover} s after the "
+        f"autopilot returned"
     )
     assert run.daemon.alive()
     assert detect is not None and detect <= 3.0 + 2 * HEARTBEAT_PERIOD_S  # link_timeout_s = 3
     assert recover is not None and recover <= 5.0
-    # the heading is absolute: the sky alone still gives it while the autopilot is silent
-    assert percentile(err_during, 95) <= 2 * CLEAR_SKY_P95_DEG
+    # Without attitude the heading loses tilt compensation (PROVIDES in health.py): what is still
+    # sent as fusable must carry a variance that covers its error (95 % within 3 sigma).
+    assert err_during.size and percentile(err_during / sig_during, 95) <= 3.0
 
 
 # --------------------------------------------------------------------------------------- camera
@@ -306,6 +311,15 @@ def test_autopilot_utc_jump(run: HilRun) -> None:
     )
     assert run.daemon.alive()
     assert ok_after is not None
+    # What the design asks for ("never reports a guessed heading as valid") does not hold while
+    # UTC is wrong: the fixes agree with each other, so the filter accepts them as a discontinuity.
+    sig = run.yaw_sigma_deg(t_on, t_off)
+    covered = err_during.size == 0 or percentile(err_during / sig, 95) <= 3.0
+    if not covered:
+        pytest.xfail(
+            f"known gap: a UTC step of {jump_s:.0f} s gives a heading {np.max(err_during):.1f} "
+            f"deg off, sent as valid (declared sigma {np.median(sig):.2f} deg, mode ok)"
+        )
 
 
 # --------------------------------------------------------------------------------------- SIGKILL
@@ -346,7 +360,7 @@ def test_sigkill_and_restart_keeps_reported_nodes(tmp_path: Path) -> None:
             f"{len(new_ids)} node events after restart, new ids from {min(created, default=None)}"
         )
         assert all(i >= len(on_disk) for i in created)
-        assert r.odometry(since=r.t_ready)
+        assert wait_for(lambda: bool(r.odometry(since=r.t_ready)), 5.0)
 
 
 # --------------------------------------------------------------------------------------- disk full

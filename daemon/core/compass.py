@@ -14,9 +14,15 @@ Evidence, per sample, that picks a root without any prior ("data decisions"):
 * cost: the second minimum of the fit cost is clearly worse (``separation_z``, the solver's own
   test). Off-zenith units see this asymmetry when the sun is well above the horizon.
 * sun side: the sky is brighter on the sun's side. The per-unit intensities S0 are fitted with a
-  first harmonic of the units' body azimuths; if the contrast is at least ``side_min_contrast``,
-  the root that turns the bright side to within ``side_max_angle_rad`` of the sun's azimuth is
-  chosen. This works when the cost cannot decide (sun low, where the cost is symmetric).
+  first harmonic of the units' body azimuths; if the contrast is within [``side_min_contrast``,
+  ``side_max_contrast``], the units leave no azimuth gap wider than ``side_max_gap_rad`` and the
+  sun is at least ``side_min_sun_alt_rad`` high, the root that turns the bright side to within
+  ``side_max_angle_rad`` of the sun's azimuth is chosen. This works where the cost cannot
+  decide (a low sun makes the cost symmetric). The gates exist because of what the real
+  recordings showed: a lamp or a glitching unit dominates the fit (contrast > 1); with the units
+  facing the sun missing, a low sun's sky looks brighter opposite the sun (the Rayleigh phase
+  function is symmetric, 1 + cos^2); the one session after sunset (sun -1..-3 deg) came out
+  flipped when the cue was allowed there, so by default it needs the sun above the horizon.
 
 If the two disagree the sample has no data decision (a conflict: a flipped fit or a misleading
 brightness, e.g. under canopy).
@@ -30,8 +36,9 @@ Ambiguity rule, in order:
    VALID), and after ``conflict_samples`` such samples in a row the continuity lock is dropped.
 2. Without a usable prior, a data decision is trusted only after ``confirm_samples`` consecutive
    data decisions that agree with each other (each within the continuity gate of the previous
-   one, a gate never wider than pi/4). Before that the sample is AMBIGUOUS. This is the restart rule: one fit flipped by a
-   model error, a bright cloud or a reflection cannot start a wrong track by itself.
+   one, a gate never wider than pi/4). Before that the sample is AMBIGUOUS. This is the restart
+   rule: one fit flipped by a model error, a bright cloud or a reflection cannot start a wrong
+   track by itself.
 """
 
 from __future__ import annotations
@@ -76,6 +83,7 @@ class CompassParams:
     side_max_contrast: above this the fit is unphysical for a sky (beyond 1 the fitted
         brightness goes negative somewhere: one unit dominates, e.g. a lamp or a glitch).
     side_min_sun_alt_rad: the cue is used only with the sun at least this high.
+    side_max_gap_rad: widest azimuth gap between the units the cue uses.
     side_max_angle_rad: the chosen root must put the bright side this close to the sun azimuth.
     """
 
@@ -95,6 +103,7 @@ class CompassParams:
     side_min_contrast: float = 0.1
     side_max_contrast: float = 1.0
     side_min_sun_alt_rad: float = 0.0
+    side_max_gap_rad: float = 2.0 * math.pi / 3.0
     side_max_angle_rad: float = 60.0 * _DEG
 
     def __post_init__(self) -> None:
@@ -119,6 +128,7 @@ class CompassParams:
                 self.side_max_contrast > self.side_min_contrast, "> side_min_contrast"
             ),
             "side_min_sun_alt_rad": (abs(self.side_min_sun_alt_rad) < 0.5 * math.pi, "|.| < pi/2"),
+            "side_max_gap_rad": (0.0 < self.side_max_gap_rad < math.pi, "(0, pi)"),
             "side_max_angle_rad": (
                 0.0 < self.side_max_angle_rad < 0.5 * math.pi,
                 "(0, pi/2): the two roots must fall on opposite sides",
@@ -254,22 +264,29 @@ def _as_k4(*arrays: np.ndarray) -> tuple[np.ndarray, ...]:
 
 @njit(cache=True, nogil=True)
 def sun_side_direction(
-    intensities: np.ndarray, d: np.ndarray, unit_weights: np.ndarray
+    intensities: np.ndarray,
+    d: np.ndarray,
+    unit_weights: np.ndarray,
+    max_gap_rad: float = 2.0 * math.pi / 3.0,
 ) -> tuple[float, float]:
     """Body azimuth of the bright side of the sky [rad, clockwise from forward] and its contrast.
 
     Fits S0_k = A + B cos(az_k) + C sin(az_k) by least squares over the units with weight > 0 and
     a finite intensity (az_k the body azimuth of the viewing direction d_k); returns
-    (atan2(C, B), hypot(B, C) / A). (NaN, 0) with fewer than 3 such units, units whose azimuths do
-    not span the circle, or A <= 0.
+    (atan2(C, B), hypot(B, C) / A). (NaN, 0) with fewer than 3 such units, A <= 0, or a gap
+    between neighbouring unit azimuths wider than ``max_gap_rad``: the harmonic would then be
+    extrapolated into a sector nobody looks at (a low sun's sky is nearly as bright opposite the
+    sun as towards it, so the sector with the sun must be seen).
     """
     m = np.zeros((3, 3))
     v = np.zeros(3)
     n = 0
+    azs = np.empty(intensities.shape[0])
     for i in range(intensities.shape[0]):
         if not (unit_weights[i] > 0.0 and math.isfinite(intensities[i])):
             continue
         az = math.atan2(d[i, 1], d[i, 0])
+        azs[n] = wrap_2pi(az)
         row = (1.0, math.cos(az), math.sin(az))
         for r in range(3):
             v[r] += row[r] * intensities[i]
@@ -277,6 +294,12 @@ def sun_side_direction(
                 m[r, c] += row[r] * row[c]
         n += 1
     if n < 3:
+        return np.nan, 0.0
+    ordered = np.sort(azs[:n])
+    gap = ordered[0] + 2.0 * math.pi - ordered[n - 1]
+    for i in range(1, n):
+        gap = max(gap, ordered[i] - ordered[i - 1])
+    if gap > max_gap_rad:
         return np.nan, 0.0
     # 3x3 solve by Cramer's rule (no LAPACK needed; the matrix is tiny and its conditioning is
     # checked through the determinant relative to n^3).
@@ -418,7 +441,8 @@ class SkyCompass:
         side_psi, side_var = math.nan, math.nan
         if p.use_sun_side and intensities is not None and alt >= p.side_min_sun_alt_rad:
             beta, contrast = sun_side_direction(
-                np.ascontiguousarray(intensities, dtype=np.float64), self.d, self.unit_weights
+                np.ascontiguousarray(intensities, dtype=np.float64), self.d, self.unit_weights,
+                p.side_max_gap_rad,
             )
             if math.isfinite(beta) and p.side_min_contrast <= contrast <= p.side_max_contrast:
                 # The heading that turns the bright side to the sun; the root nearest to it is

@@ -43,6 +43,7 @@ from tqdm import tqdm
 
 from ..core.navigator import FrameInput, HeadingInput, Navigator, StepOutput
 from ..core.params import NavParams
+from ..core.templates import TemplateStore, downsample, patch_normalize
 from ..map_store import MapStore
 from . import metrics as M
 from .dataset_errors import DatasetError, SkipCounter
@@ -65,24 +66,35 @@ _MOVING_MPS = 1.0
 NORDLAND_FOV_DEG = 75.0
 
 
+#: Match thresholds of the Nordland profile, set on the first half of the route (frames <= 8940)
+#: as the largest threshold whose precision is >= 0.95 (docs/results-e2-e3.md).
+NORDLAND_VT_THRESHOLD = {"scanline": 0.06, "patch2d": 0.43}
+
+
 def nordland_params(mode: str = "absolute", template_kind: str = "scanline") -> NavParams:
     """The Nordland profile: NavParams for 64 x 32 frames about 240 m apart at up to 40 m/s.
 
-    Choices (reasons in docs/replay.md): the estimated 75 degree field of view; match thresholds
-    set on the first half of the route for a loop-closure precision >= 0.95; grid cells of 100 m
-    (36 cells: a 3.6 km torus, so one 240 m step moves the packet 2.4 cells, within the
-    excitation kernel, and dead-reckoning drift between two seasons stays within the matching
-    scale for a few kilometres); the head-direction and grid-cell match scales unchanged.
+    Choices (reasons and the runs behind them in docs/replay.md):
+
+    * ``camera_fov_deg`` 75: estimated from the data (``NORDLAND_FOV_DEG``);
+    * ``vt_threshold``: ``NORDLAND_VT_THRESHOLD``, tuned on the first half of the route;
+    * ``offset_window_px`` 3: the FOV estimate is good to about +-10 %, i.e. +-2 px at 20 deg;
+    * grid cells of 1000 m (36 cells: a 36 km torus). One 240 m step moves the packet 0.24 cells
+      (NeuroSLAM's 1 m cells would wrap the 36 m torus nearly seven times per frame and make the
+      packet a hash of the position); ``gc_match_scale_cells`` 1, so a node matches only when the
+      packets agree within about 2 km, the dead-reckoning drift over half the route; no
+      view-cell injection (``view_cell_energy`` 0): with the speed from GPS and an absolute
+      heading, the dead-reckoned packet is a better position memory than a cross-season
+      template, whose best match is right for 5-25 % of frames at most;
+    * ``v_max`` 50 m/s (the train's speed; only used by visual speed) and ``hd_height_cell_m``
+      10 m (height is not estimated: ``climb_mps`` is 0 on the railway).
     """
-    if template_kind == "patch2d":
-        thr = 0.50
-    else:
-        thr = 0.12
+    thr = NORDLAND_VT_THRESHOLD[template_kind]
     return NavParams(
         mode=mode, template_kind=template_kind, template_width=64, template_height=32,
         patch_size=5, camera_fov_deg=NORDLAND_FOV_DEG, offset_window_px=3,
-        baseline_shift_px=16, vt_threshold=thr, v_max=50.0, gc_cell_size_m=100.0,
-        hd_height_cell_m=10.0,
+        baseline_shift_px=16, vt_threshold=thr, v_max=50.0, gc_cell_size_m=1000.0,
+        gc_match_scale_cells=1.0, view_cell_energy=0.0, hd_height_cell_m=10.0,
     )
 
 
@@ -167,6 +179,9 @@ class FrameLog:
     node_id: list[int]
     node_event: list[str]
     node_from_first_session: list[bool]
+    first_session_candidate: list[int]
+    first_session_distance: list[float]
+    first_session_correct: list[bool]
 
     @classmethod
     def empty(cls) -> FrameLog:
@@ -247,16 +262,21 @@ def run_image_replay(dataset: str | Path, out_dir: str | Path, mode: str = "abso
     node_frame: list[int] = []  # node id -> position in `frames` of its creating frame
     loops: list[tuple[int, int]] = []  # (src node, dst node) of each loop-closure edge
     session = None
+    probe: _FirstSessionProbe | None = None
     bar = tqdm(total=len(frames), desc=f"replay {mode}", unit="frame", file=sys.stderr,
                disable=not progress, mininterval=0.5)
     for k, f in enumerate(frames):
         if f.session != session:
+            if session is not None and probe is None:
+                probe = _FirstSessionProbe(nav, params)
             # every session (the first included) leaves the same depot with the same heading
             nav.reset(start[0], start[1], 0.0, start[2])
             session = f.session
         prev_node = nav.map.current
         inp = FrameInput(
-            image=f.image, dt_s=max(f.dt_s, 0.0),
+            # A dark frame (tunnel, black lead-in) patch-normalises to all zeros: as a template
+            # it would match every other dark frame along the route, so it is not shown.
+            image=None if f.dark else f.image, dt_s=max(f.dt_s, 0.0),
             heading=HeadingInput(f.heading_rad, f.heading_sigma_rad ** 2, f.heading_valid),
             speed_mps=f.speed_mps, climb_mps=f.climb_mps, t_s=f.t_s)
         t0 = time.perf_counter()
@@ -270,6 +290,11 @@ def run_image_replay(dataset: str | Path, out_dir: str | Path, mode: str = "abso
             loops.append((prev_node, o.node_id))
         _log_frame(log, f, k, o, frames, template_frame, node_frame, first_session,
                    multi_session, radius_m, step_s)
+        cand, dist = probe.best(f) if probe is not None and log.evaluated[-1] else (-1, math.inf)
+        log.first_session_candidate.append(frames[template_frame[cand]].index if cand >= 0 else -1)
+        log.first_session_distance.append(dist)
+        log.first_session_correct.append(
+            cand >= 0 and _distance(frames, k, template_frame[cand]) <= radius_m)
         bar.update(1)
     bar.close()
 
@@ -334,6 +359,41 @@ def _log_frame(log: FrameLog, f: ReplayFrame, k: int, o: StepOutput, frames: lis
     log.node_event.append(o.node_event)
     nf = node_frame[o.node_id] if 0 <= o.node_id < len(node_frame) else -1
     log.node_from_first_session.append(nf >= 0 and frames[nf].session == first_session)
+
+
+class _FirstSessionProbe:
+    """The first session's templates, frozen when the second session starts, searched the way
+    the navigator searches (same kind, mode, window, gate) but outside the timed step.
+
+    It answers what the logged best candidate cannot: the best match among the EARLIER session's
+    templates only (the navigator's best candidate is often the current session's previous
+    frame), i.e. how often cross-season recognition is possible at all, at any threshold.
+    """
+
+    def __init__(self, nav: Navigator, p: NavParams) -> None:
+        src = nav.templates
+        self.p = p
+        self.store = TemplateStore(p.template_kind, p.template_width, p.template_height,
+                                   capacity=max(1, len(src)))
+        for i in range(len(src)):
+            self.store.add(src.templates[i], float(src.headings[i]), i)
+        # the navigator's heading gate (Navigator.__init__): half the field of view plus the
+        # search window
+        self.gate = 0.5 * p.camera_fov_rad + (p.offset_window_px + 1) / p.k_px_per_rad
+
+    def best(self, f: ReplayFrame) -> tuple[int, float]:
+        """(template id, distance) of the best first-session template for frame f."""
+        if f.image is None or len(self.store) == 0:
+            return -1, math.inf
+        p = self.p
+        small = downsample(f.image, p.template_height, p.template_width)
+        q = self.store.make_template(patch_normalize(small, p.patch_size))
+        if p.mode == "absolute" and f.heading_valid:
+            r = self.store.match_absolute(q, f.heading_rad, p.k_px_per_rad, p.offset_window_px,
+                                          self.gate, fallback_rho=p.baseline_shift_px)
+        else:
+            r = self.store.match_baseline(q, p.baseline_shift_px)
+        return r.id, r.distance
 
 
 # --------------------------------------------------------------------------------------------------
@@ -403,23 +463,32 @@ def compute_metrics(log: dict[str, np.ndarray], nav: Navigator, frames: list[Rep
         dst = np.array([along(b) for _, b in loops])
         false_loops = M.false_loop_fraction(src, dst, radius_m)
     elif loops:
-        d = np.array([math.hypot(frames[node_frame[a]].gt_north_m - frames[node_frame[b]].gt_north_m,
-                                 frames[node_frame[a]].gt_east_m - frames[node_frame[b]].gt_east_m)
-                      for a, b in loops])
+        fa = [frames[node_frame[a]] for a, _ in loops]
+        fb = [frames[node_frame[b]] for _, b in loops]
+        d = np.array([math.hypot(x.gt_north_m - y.gt_north_m, x.gt_east_m - y.gt_east_m)
+                      for x, y in zip(fa, fb, strict=True)])
         false_loops = float(np.mean(d > radius_m))
     else:
         false_loops = math.nan
     merged = float(np.mean(log["node_from_first_session"][ev])) if ev.any() else math.nan
+    fs_d, fs_ok = log["first_session_distance"][ev], log["first_session_correct"][ev]
+    fthr, fprec, frec = _thin_curve(*M.pr_curve(fs_d, fs_ok))
+    halves = _half_metrics(matched[ev], log["correct"].astype(bool)[ev], fs_ok)
     return {
+        **halves,
+        "vt_first_session_best_correct_fraction": _mean(fs_ok),
+        "vt_first_session_max_precision_at_recall_0.01": _max_precision(fprec, frec, 0.01),
+        "pr_first_session_thresholds": fthr, "pr_first_session_precision": fprec,
+        "pr_first_session_recall": frec,
         "frames": int(len(frames)), "evaluated_frames": int(ev.sum()),
         "vt_precision": pr.precision, "vt_recall": pr.recall, "vt_f1": pr.f1,
         "vt_matched": pr.matched, "vt_correct": pr.correct,
         "vt_cross_precision": cross.precision, "vt_cross_recall": cross.recall,
         "vt_cross_f1": cross.f1, "vt_cross_matched": cross.matched,
-        "vt_best_correct_fraction": float(np.mean(log["candidate_correct"][ev])) if ev.any()
-        else math.nan,
-        "vt_match_ms_median": _percentile(match_ms, 50), "vt_match_ms_p99": _percentile(match_ms, 99),
-        "vt_comparisons_per_frame": float(np.mean(log["comparisons"][ev])) if ev.any() else math.nan,
+        "vt_best_correct_fraction": _mean(log["candidate_correct"][ev]),
+        "vt_match_ms_median": _percentile(match_ms, 50),
+        "vt_match_ms_p99": _percentile(match_ms, 99),
+        "vt_comparisons_per_frame": _mean(log["comparisons"][ev]),
         "templates": len(nav.templates), "nodes": int(pos.shape[0]),
         "edges": int(nav.map.edges().src.shape[0]), "loop_closures": len(loops),
         "ate_rms_m": ate_rms, "ate_median_m": ate_med,
@@ -430,6 +499,32 @@ def compute_metrics(log: dict[str, np.ndarray], nav: Navigator, frames: list[Rep
         "step_ms_median": _percentile(step_ms, 50), "step_ms_p99": _percentile(step_ms, 99),
         "pr_thresholds": thr_c, "pr_precision": prec_c, "pr_recall": rec_c,
     }
+
+
+def _mean(x: np.ndarray) -> float:
+    return float(np.mean(x)) if np.asarray(x).size else math.nan
+
+
+def _max_precision(prec: list[float], rec: list[float], min_recall: float) -> float:
+    """Highest precision on a PR curve among points with recall >= min_recall (NaN: none)."""
+    p, r = np.asarray(prec, dtype=float), np.asarray(rec, dtype=float)
+    ok = (r >= min_recall) & np.isfinite(p)
+    return float(p[ok].max()) if ok.any() else math.nan
+
+
+def _half_metrics(matched: np.ndarray, correct: np.ndarray, fs_ok: np.ndarray
+                  ) -> dict[str, float]:
+    """Precision / recall / first-session best-correct of the first and second half of the
+    evaluated frames (in dataset order): thresholds are tuned on part 1, part 2 is held out."""
+    out: dict[str, float] = {}
+    h = matched.size // 2
+    for name, sl in (("part1", slice(0, h)), ("part2", slice(h, None))):
+        pr = M.precision_recall(matched[sl], correct[sl])
+        out[f"vt_precision_{name}"] = pr.precision
+        out[f"vt_recall_{name}"] = pr.recall
+        out[f"vt_first_session_best_correct_{name}"] = (
+            float(np.mean(fs_ok[sl])) if fs_ok[sl].size else math.nan)
+    return out
 
 
 def _thin_curve(thr: np.ndarray, prec: np.ndarray, rec: np.ndarray, n: int = 400

@@ -163,8 +163,14 @@ def plot_pr(runs: Sequence[tuple[str, dict[str, Any]]], path: Path) -> bool:
         pa = np.array([np.nan if v is None else v for v in p], dtype=float)
         ra = np.array([np.nan if v is None else v for v in r], dtype=float)
         ax.plot(ra, pa, label=name)
+        colour = ax.lines[-1].get_color()
         if m.get("vt_recall") is not None and m.get("vt_precision") is not None:
-            ax.plot([m["vt_recall"]], [m["vt_precision"]], "o", color=ax.lines[-1].get_color())
+            ax.plot([m["vt_recall"]], [m["vt_precision"]], "o", color=colour)
+        fp, fr = m.get("pr_first_session_precision"), m.get("pr_first_session_recall")
+        if fp and fr:  # best earlier-session template only: cross-season recognition
+            ax.plot(np.array([np.nan if v is None else v for v in fr], dtype=float),
+                    np.array([np.nan if v is None else v for v in fp], dtype=float), "--",
+                    color=colour, lw=1, label=f"{name}, earlier session only")
         any_curve = True
     if not any_curve:
         plt.close(fig)
@@ -174,8 +180,8 @@ def plot_pr(runs: Sequence[tuple[str, dict[str, Any]]], path: Path) -> bool:
     ax.set_xlim(0, 1)
     ax.set_ylim(0, 1.02)
     ax.grid(alpha=0.3)
-    ax.set_title("template recognition (dot: the run's threshold)")
-    ax.legend(fontsize=8)
+    ax.set_title("template recognition (dot: the run's threshold)", fontsize=10)
+    ax.legend(fontsize=8, loc="upper right")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -198,8 +204,11 @@ def plot_map(run_dir: Path, name: str, path: Path, log: dict[str, np.ndarray] | 
         return False
     fig, ax = plt.subplots(figsize=(6.5, 6.5))
     if log and "gt_north_m" in log:
-        ax.plot(log["gt_east_m"], log["gt_north_m"], "-", color="0.6", lw=2.5, alpha=0.6,
-                label="ground truth")
+        sessions = log["session"] if "session" in log else np.zeros(log["gt_north_m"].size)
+        for i, sname in enumerate(dict.fromkeys(sessions.tolist())):  # one line per session
+            sel = sessions == sname
+            ax.plot(log["gt_east_m"][sel], log["gt_north_m"][sel], "-", color="0.6", lw=2.5,
+                    alpha=0.6, label="ground truth" if i == 0 else None)
     pos = arr["pos"]
     src, dst = arr["edge_src"], arr["edge_dst"]
     gap = np.abs(dst.astype(np.int64) - src.astype(np.int64)) > 1  # not consecutive nodes
@@ -212,7 +221,7 @@ def plot_map(run_dir: Path, name: str, path: Path, log: dict[str, np.ndarray] | 
     ax.set_ylabel("north (m)")
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="upper left")
     ax.set_title(f"map: {name}")
     fig.tight_layout()
     fig.savefig(path, dpi=110)

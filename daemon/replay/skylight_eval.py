@@ -47,7 +47,7 @@ NIGHT_SUN_DEG = -5.0
 LOG_COLUMNS = (
     "session", "open_sky", "recording", "t_s", "unix_time_s", "imu_yaw_deg", "sun_azimuth_deg",
     "sun_altitude_deg", "psi_deg", "sigma_deg", "valid", "status", "resolved_by",
-    "n_units_used", "reference_deg", "error_deg", "step_ms",
+    "n_units_used", "reference_deg", "error_deg", "error_recording_offset_deg", "step_ms",
 )
 
 
@@ -100,6 +100,8 @@ def _summary(rows: list[dict[str, object]], sessions: list[dict[str, object]]) -
     rec = np.array([int(r["recording"]) for r in rows])
     med, p95 = _stats(err[valid])
     med_h, p95_h = _stats(err[valid & (rec > 1)])
+    err_rec = np.array([float(r["error_recording_offset_deg"]) for r in rows])
+    med_r, p95_r = _stats(err_rec[valid])
     day = alt > 0.0
     n_valid = int(valid.sum())
     return {
@@ -109,6 +111,8 @@ def _summary(rows: list[dict[str, object]], sessions: list[dict[str, object]]) -
         "heading_p95_deg": p95,
         "heading_median_deg_heldout": med_h,
         "heading_p95_deg_heldout": p95_h,
+        "diagnostic_median_deg_recording_offset": med_r,
+        "diagnostic_p95_deg_recording_offset": p95_r,
         "valid_fraction": float(valid.mean()),
         "valid_fraction_sun_above_0": float(valid[day].mean()) if day.any() else math.nan,
         "false_valid_fraction": float((err[valid] > FALSE_VALID_DEG).sum() / n_valid)
@@ -185,6 +189,17 @@ def evaluate_session(
         r["error_deg"] = float(err_i) if r["valid"] else math.nan
     alt = np.array([float(r["sun_altitude_deg"]) for r in rows])
     rec_no = np.array([int(r["recording"]) for r in rows])
+    # Diagnostic only (not an EVALUATION.md metric): one offset per recording removes the jumps of
+    # the IMU's re-initialisations from the reference; it could hide a flip of a whole recording,
+    # so it is never used for the failed-session test.
+    err_rec = np.full(len(rows), np.nan)
+    for number in np.unique(rec_no):
+        sel = (rec_no == number) & valid
+        if sel.any():
+            off_r = circular_median(psi[sel] + yaw[sel])
+            err_rec[sel] = np.degrees(np.abs(wrap_pi_array(psi[sel] - (off_r - yaw[sel]))))
+    for r, e_r in zip(rows, err_rec, strict=True):
+        r["error_recording_offset_deg"] = float(e_r)
     e_valid = err[valid]
     med, p95 = _stats(e_valid)
     med_h, p95_h = _stats(err[valid & (rec_no > 1)])
@@ -201,6 +216,8 @@ def evaluate_session(
         "heading_p95_deg": p95,
         "heading_median_deg_heldout": med_h,
         "heading_p95_deg_heldout": p95_h,
+        "diagnostic_median_deg_recording_offset": _stats(err_rec[valid])[0],
+        "diagnostic_p95_deg_recording_offset": _stats(err_rec[valid])[1],
         "valid_fraction": float(valid.mean()) if valid.size else math.nan,
         "false_valid_fraction": float((e_valid > FALSE_VALID_DEG).mean())
         if e_valid.size
@@ -237,6 +254,7 @@ def _plots(rows: list[dict[str, object]], out_dir: Path) -> list[str]:
             ax.scatter(x, y, s=2, alpha=0.3, color=colour, label=label, rasterized=True)
         ax.axhline(FALSE_VALID_DEG, color="tab:red", lw=0.8, ls="--", label="false-valid limit")
         ax.set_yscale("symlog", linthresh=1.0)
+        ax.set_ylim(0.0, 180.0)  # a flipped heading would show near 180
         ax.set_xlabel(x_label)
         ax.set_ylabel("|heading error| [deg] (valid samples)")
         ax.legend(loc="upper right", markerscale=4)
@@ -381,6 +399,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--skip-bad", action="store_true", help="count and skip bad rows/files")
     ap.add_argument("--no-calibration", action="store_true", help="use raw photodiode counts")
+    ap.add_argument("--no-sun-side", action="store_true",
+                    help="disable the intensity (sun-side) ambiguity cue")
     ap.add_argument("--max-rows", type=int, default=None, help="samples per recording (test)")
     ap.add_argument("--session", action="append", default=None, help="only this session")
     args = ap.parse_args(argv)
@@ -390,6 +410,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         metrics = run_skylight(
             args.dataset, args.out, seed=args.seed, skip_bad=args.skip_bad,
             calibrate=not args.no_calibration, max_rows=args.max_rows,
+            params=CompassParams(use_sun_side=not args.no_sun_side),
             session_names=args.session, progress=sys.stderr.isatty(),
         )
     except DatasetError as err:

@@ -1,0 +1,118 @@
+"""``skynav eval``: the markdown report and the plots, on hand-made run folders."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from skynav.map_store import MapStore
+from skynav.replay.report import (
+    IMAGE_ROWS,
+    evaluate,
+    format_value,
+    is_skylight_run,
+    load_run,
+    main,
+    metrics_table,
+    read_frames_log,
+)
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def _image_run(folder: Path, precision: float, mode: str) -> None:
+    folder.mkdir(parents=True)
+    metrics = {
+        "mode": mode, "template_kind": "scanline", "frames": 4, "evaluated_frames": 2,
+        "vt_precision": precision, "vt_recall": 0.25, "vt_f1": None, "ate_rms_m": 12.5,
+        "false_loop_fraction": None, "step_ms_median": 1.25,
+        "pr_thresholds": [0.1, 0.2, 0.3], "pr_precision": [None, 1.0, 0.5],
+        "pr_recall": [0.0, 0.25, 0.5],
+    }
+    (folder / "metrics.json").write_text(json.dumps(metrics))
+    with (folder / "frames.csv").open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["session", "t_s", "gt_north_m", "gt_east_m", "heading_deg",
+                    "gt_heading_deg"])
+        for k in range(4):
+            w.writerow(["s", k, 10.0 * k, 0.0, 359.0 + k, 1.0 + k if k != 2 else ""])
+    with MapStore.open(folder / "map.sqlite", vehicle="replay") as st:
+        st.add_template(0, np.zeros(8, np.float32), 0.0, 0)
+        for i in range(3):
+            st.add_node(i, np.array([10.0 * i, 1.0, 0.0, 0.0]), 0, np.zeros(3), np.zeros(2),
+                        float(i))
+        st.add_edge(0, 0, 1, np.array([10.0, 0.0, 0.0]), 0.0)
+        st.add_edge(1, 1, 2, np.array([10.0, 0.0, 0.0]), 0.0)
+        st.add_edge(2, 2, 0, np.array([-20.0, 0.0, 0.0]), math.pi)  # a loop closure
+
+
+def _sky_run(folder: Path) -> None:
+    folder.mkdir(parents=True)
+    (folder / "metrics.json").write_text(json.dumps({
+        "frames": 100, "heading_median_deg": 4.25, "heading_p95_deg": 20.0,
+        "valid_fraction": 0.9, "false_valid_fraction": 0.0, "failed_sessions": ["s07"],
+    }))
+
+
+def test_format_value() -> None:
+    assert format_value(None, ".3f") == "—"
+    assert format_value(float("nan"), ".3f") == "—"
+    assert format_value(0.98765, ".3f") == "0.988"
+    assert format_value(12.0, "d") == "12"
+    assert format_value([], "s") == "none"
+    assert format_value(["a", "b"], "s") == "a, b"
+
+
+def test_metrics_table_side_by_side() -> None:
+    table = metrics_table([("x", {"vt_precision": 0.5}), ("y", {"vt_precision": 1.0})],
+                          IMAGE_ROWS)
+    lines = table.splitlines()
+    assert lines[0] == "| metric | x | y |"
+    assert "| VT precision | 0.500 | 1.000 |" in lines
+    assert len(lines) == 3  # rows that no run has are left out
+
+
+def test_skylight_detection() -> None:
+    assert is_skylight_run({"heading_median_deg": 3.0})
+    assert not is_skylight_run({"vt_precision": 1.0, "heading_rmse_deg": 2.0})
+
+
+def test_evaluate_two_image_runs_and_a_skylight_run(tmp_path: Path) -> None:
+    a, b, s = tmp_path / "runs" / "abs", tmp_path / "runs" / "base", tmp_path / "runs" / "sky"
+    _image_run(a, 0.75, "absolute")
+    _image_run(b, 0.5, "baseline")
+    _sky_run(s)
+    report = evaluate([a, b, s], tmp_path / "report")
+    text = report.read_text()
+    assert "| metric | abs | base |" in text
+    assert "| VT precision | 0.750 | 0.500 |" in text
+    assert "| VT F1 | — | — |" in text  # null in metrics.json
+    assert "| metric | sky |" in text and "| heading error median (deg) | 4.25 |" in text
+    assert "| failed sessions | s07 |" in text
+    for png in ("pr_curves.png", "map_abs.png", "map_base.png", "heading_abs.png"):
+        path = tmp_path / "report" / png
+        assert path.read_bytes()[:8] == PNG_MAGIC, png
+        assert f"]({png})" in text
+    assert main([str(a), "--out", str(tmp_path / "cli")]) == 0
+    assert (tmp_path / "cli" / "report.md").is_file()
+
+
+def test_read_frames_log_parses_numbers_and_blanks(tmp_path: Path) -> None:
+    _image_run(tmp_path / "r", 1.0, "absolute")
+    log = read_frames_log(tmp_path / "r")
+    assert log is not None
+    np.testing.assert_array_equal(log["gt_north_m"], [0.0, 10.0, 20.0, 30.0])
+    assert math.isnan(log["gt_heading_deg"][2])
+    assert log["session"].tolist() == ["s"] * 4  # text columns stay text
+
+
+def test_missing_or_bad_metrics_name_the_file(tmp_path: Path) -> None:
+    with pytest.raises(FileNotFoundError, match="metrics.json"):
+        load_run(tmp_path)
+    (tmp_path / "metrics.json").write_text("{not json")
+    with pytest.raises(ValueError, match="metrics.json"):
+        load_run(tmp_path)
