@@ -52,6 +52,27 @@ def setup_logging(fmt: str, level: str) -> None:
     root.setLevel(level.upper())
 
 
+def numba_cache_tag() -> str:
+    """A tag of the compiled code's sources: numba's on-disk cache does not notice when a jitted
+    function's *callee* in another module changes, so a cache directory is only ever reused by the
+    exact same core sources (and numba version)."""
+    import hashlib
+    from importlib.metadata import version
+
+    h = hashlib.sha256(version("numba").encode())
+    for p in sorted((Path(__file__).parent / "core").glob("*.py")):
+        h.update(p.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def _versioned_numba_cache(default_base: Path | None) -> None:
+    """Point NUMBA_CACHE_DIR at <base>/<tag> before numba is imported (systemd sets the base)."""
+    base = os.environ.get("NUMBA_CACHE_DIR") or (str(default_base) if default_base else None)
+    if base and "NUMBA_CACHE_DIR_BASE" not in os.environ:
+        os.environ["NUMBA_CACHE_DIR_BASE"] = base
+        os.environ["NUMBA_CACHE_DIR"] = str(Path(base) / numba_cache_tag())
+
+
 def _load_config(path: str | None) -> config_mod.Config:
     if path is None:
         default = config_mod.DEFAULT_PATH
@@ -106,9 +127,10 @@ def cmd_run(args: argparse.Namespace) -> int:
             status.done()
         print(_format_summary(summary))
         return 0
-    from .supervisor import StartupError, Supervisor
+    state_dir = Path(cfg["vehicle"]["state_dir"])
+    _versioned_numba_cache(state_dir / "numba-cache" if os.access(state_dir, os.W_OK) else None)
+    from .supervisor import StartupError, Supervisor  # imports numba: after the cache choice
 
-    os.environ.setdefault("NUMBA_CACHE_DIR", str(Path(cfg["vehicle"]["state_dir"]) / "numba-cache"))
     try:
         sup = Supervisor(cfg, camera_factory=_camera_factory(cfg), duration_s=args.duration)
         return asyncio.run(sup.run())
@@ -233,6 +255,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     setup_logging(args.log_format, args.log_level)
+    _versioned_numba_cache(None)  # only when NUMBA_CACHE_DIR is set (systemd, benchmarks)
     if args.command == "config" and getattr(args, "file_opt", None) and not args.file:
         args.file = args.file_opt
     if args.command == "run" and args.simulate and args.duration is None:

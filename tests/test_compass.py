@@ -235,10 +235,9 @@ def test_noise_free_heading_is_exact_and_valid_at_once():
         assert fix.n_units_used == int(np.sum(dops >= cp.CompassParams().min_dop))
 
 
-@pytest.mark.xfail(strict=True, reason="skylight.heading_multi misses a minimum exactly at psi = 0 "
-                   "(the 0/2pi seam of its derivative grid) and solve_heading then returns the "
-                   "partner root as VALID; reported upstream")
 def test_noise_free_heading_exactly_north():
+    # regression: a minimum exactly at psi = 0 (the seam of the root grid) was once missed and the
+    # partner root came out VALID, 180 deg off
     d, r1, r2 = ring()
     comp = cp.SkyCompass(d, r1, r2, np.ones(8), cp.CompassParams(confirm_samples=1))
     t = morning_time(15.0)

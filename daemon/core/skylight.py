@@ -348,12 +348,17 @@ def heading_multi(
     minima = np.empty(4)
     costs = np.empty(4)
     n_min = 0
-    d_prev, _ = _cost_derivatives(0.0, p)
+    d_first, _ = _cost_derivatives(0.0, p)
+    d_prev = d_first
     for i in range(_ROOT_GRID):
         lo = i * step
         hi = (i + 1) * step
-        d_next, _ = _cost_derivatives(hi, p)
-        if d_prev < 0.0 <= d_next and n_min < 4:
+        # J' is periodic: the last interval ends at the very value it started with, so that rounding
+        # of cos/sin at 2*pi cannot hide a minimum lying on the 0 / 2*pi seam
+        d_next = d_first if i == _ROOT_GRID - 1 else _cost_derivatives(hi, p)[0]
+        # a sign change of J' from - to + brackets a minimum; a derivative exactly 0 at a grid
+        # node counts for the interval it starts
+        if (d_prev < 0.0 <= d_next or d_prev == 0.0 < d_next) and n_min < 4:
             psi = wrap_2pi(_refine_minimum(lo, hi, p))
             minima[n_min] = psi
             costs[n_min] = _cost(psi, a, b, c, weights, w_sum)

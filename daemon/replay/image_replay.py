@@ -194,6 +194,7 @@ class FrameLog:
 def _start_pose(frames: list[ReplayFrame]) -> tuple[float, float, float]:
     """(north m, east m, heading rad) of the first session's start: position of its first frame
     with a known position, heading of the first frame that moves (else the first known one)."""
+    frames = [f for f in frames if f.session == frames[0].session]
     north = east = 0.0
     for f in frames:
         if math.isfinite(f.gt_north_m) and math.isfinite(f.gt_east_m):
