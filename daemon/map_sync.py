@@ -11,7 +11,8 @@ SD card or a VM disk, ten times the step itself):
   Batches are written in order; a node is reported (Zenoh ``nodes``) only after its commit, so a
   reported node survives a SIGKILL or a power cut.
 
-A failed write (disk full, read-only) leaves the rows queued in the store for retry and is reported as
+A failed write (disk full, read-only) leaves the rows queued in the store for retry and is reported
+as
 a degraded map store; the navigator's map stays valid in memory.
 """
 

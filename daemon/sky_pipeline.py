@@ -102,6 +102,7 @@ class SkyPipeline:
         self.attitude: AttitudeSample | None = None
         self.last_fix: HeadingFix | None = None
         self.last_fix_t = -math.inf
+        self.time_hold_until = -math.inf  # after a UTC step: no sun until this monotonic time
         self.counts = {
             "readings": 0,
             "fixes_valid": 0,
@@ -113,7 +114,7 @@ class SkyPipeline:
     # ------------------------------------------------------------------ context
     def unix_time(self, t_mono: float) -> float:
         """UTC (Unix s) at monotonic time t_mono from the latest autopilot time (NaN: none)."""
-        if self.utc is None:
+        if self.utc is None or t_mono < self.time_hold_until:
             return math.nan
         return self.utc.unix_time_s + (t_mono - self.utc.t_mono)
 

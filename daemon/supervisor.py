@@ -53,6 +53,7 @@ LOOP_STALL_S = 2.0
 GNSS_SPEED_MAX_AGE_S = 1.0
 MIN_PLAUSIBLE_UNIX_S = 1_577_836_800.0  # 2020-01-01: anything earlier is a boot clock
 UTC_JUMP_S = 2.0
+UTC_SETTLE_S = 10.0
 
 
 class StartupError(RuntimeError):
@@ -121,6 +122,7 @@ class Supervisor:
         self.sensor: SkylightSerialDriver | None = None
         self.exit_code = 0
         self.utc_jumps = 0
+        self._shutting_down = False
         self._bad_time_logged = False
 
     # ------------------------------------------------------------------ building
@@ -328,10 +330,14 @@ class Supervisor:
         if self.utc is not None:
             jump = t.unix_time_s - (self.utc.unix_time_s + (t.t_mono - self.utc.t_mono))
             if abs(jump) > UTC_JUMP_S:
-                # the wall clock stepped (GNSS lock, operator): follow it; rates and intervals use
-                # the monotonic clock and are unaffected
-                log.warning("UTC time jumped by %+.1f s (%s)", jump, t.source)
+                # The autopilot's UTC stepped. Either the old or the new time is wrong, and a wrong
+                # time is a wrong sun and so a wrong heading that every later fix agrees with: trust
+                # neither until the new time has run steadily for UTC_SETTLE_S (no sun, no heading
+                # meanwhile: the gyro carries the last good heading for its propagation window).
+                log.warning("UTC time jumped by %+.1f s (%s); no heading until it has been steady "
+                            "for %.0f s", jump, t.source, UTC_SETTLE_S)
                 self.utc_jumps += 1
+                self.sky.time_hold_until = t.t_mono + UTC_SETTLE_S
         self.utc = t
         self.sky.utc = t
 
@@ -390,7 +396,7 @@ class Supervisor:
         except Exception:  # a bug in the core: log it once per occurrence, keep the daemon alive
             log.exception("core step failed")
             return
-        if batch is not None:
+        if batch is not None and not self._shutting_down:  # else the final flush writes it
             loop = asyncio.get_running_loop()
             wfut = loop.run_in_executor(self._writer_exec, self.sync.write, batch)
             wfut.add_done_callback(lambda f: loop.call_soon_threadsafe(self._written, f))
@@ -489,7 +495,7 @@ class Supervisor:
             sensor_ok=sensor_ok,
             sky_status=fix.status_name if fix is not None else "",
             sky_fix_age_s=now - self.sky.last_fix_t,
-            have_time=self.utc is not None,
+            have_time=math.isfinite(self.sky.unix_time(now)),
             have_position=math.isfinite(lat) and math.isfinite(lon),
             camera_ok=cam_ok,
             attitude_age_s=att_age,
@@ -561,6 +567,13 @@ class Supervisor:
         if self.sensor is not None:
             for k, v in self.sensor.stats.items():
                 c[f"skylight_{k}"] = int(v)
+            for k, v in self.sensor.parser.stats.items():
+                c[f"serial_{k}"] = int(v)
+        pub = getattr(self, "publisher", None)
+        if pub is not None:
+            st = pub.stats()
+            c["publisher_ticks"] = st.ticks
+            c["publisher_missed_deadlines"] = st.missed_deadlines
         for k, v in self.sky.counts.items():
             c[f"sky_{k}"] = int(v)
         return c
@@ -568,6 +581,7 @@ class Supervisor:
     # ------------------------------------------------------------------ shutdown
     async def _shutdown(self) -> None:
         """Stop within ~2 s: publisher, drivers, core (map flushed), outputs."""
+        self._shutting_down = True
         self.notifier.stopping()
         self.watchdog.stop()
         pub = getattr(self, "publisher", None)

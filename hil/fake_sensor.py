@@ -64,6 +64,8 @@ class FakeSkylightSensor:
         """Create a new pty and point the symlink at it (a replug)."""
         with self._lock:
             master, slave = os.openpty()
+            # a real serial line never blocks its sender: when nobody reads, bytes are lost
+            os.set_blocking(master, False)
             self._master, self._slave = master, slave
             tmp = self.path.with_name(self.path.name + ".new")
             with contextlib.suppress(FileNotFoundError):

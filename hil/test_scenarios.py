@@ -311,15 +311,11 @@ def test_autopilot_utc_jump(run: HilRun) -> None:
     )
     assert run.daemon.alive()
     assert ok_after is not None
-    # What the design asks for ("never reports a guessed heading as valid") does not hold while
-    # UTC is wrong: the fixes agree with each other, so the filter accepts them as a discontinuity.
+    # "never report a guessed heading as valid": a UTC step makes the time untrusted (no_fix)
+    # until it has been steady, so nothing sent during the jump is off by more than its sigma says
     sig = run.yaw_sigma_deg(t_on, t_off)
-    covered = err_during.size == 0 or percentile(err_during / sig, 95) <= 3.0
-    if not covered:
-        pytest.xfail(
-            f"known gap: a UTC step of {jump_s:.0f} s gives a heading {np.max(err_during):.1f} "
-            f"deg off, sent as valid (declared sigma {np.median(sig):.2f} deg, mode ok)"
-        )
+    assert err_during.size == 0 or percentile(err_during / sig, 95) <= 3.0
+    assert any("no_fix" in m for m in modes)
 
 
 # --------------------------------------------------------------------------------------- SIGKILL
