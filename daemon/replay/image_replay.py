@@ -67,7 +67,7 @@ NORDLAND_FOV_DEG = 75.0
 
 
 #: Match thresholds of the Nordland profile, set on the first half of the route (frames <= 8940)
-#: as the largest threshold whose precision is >= 0.95 (docs/results-e2-e3.md).
+#: as about the largest threshold whose precision is >= 0.95 (docs/replay.md).
 NORDLAND_VT_THRESHOLD = {"scanline": 0.06, "patch2d": 0.43}
 
 

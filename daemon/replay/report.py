@@ -214,8 +214,10 @@ def plot_map(run_dir: Path, name: str, path: Path, log: dict[str, np.ndarray] | 
     gap = np.abs(dst.astype(np.int64) - src.astype(np.int64)) > 1  # not consecutive nodes
     for s, d, g in zip(src, dst, gap, strict=True):
         ax.plot([pos[s, 1], pos[d, 1]], [pos[s, 0], pos[d, 0]], "-",
-                color="tab:red" if g else "0.3", lw=0.8 if g else 0.4, alpha=0.7)
-    ax.plot(pos[:, 1], pos[:, 0], ".", ms=2, color="tab:blue", label=f"{len(pos)} nodes")
+                color="tab:red" if g else "0.3", lw=0.8 if g else 0.4, alpha=0.7,
+                zorder=3 if g else 1)
+    ax.plot(pos[:, 1], pos[:, 0], ".", ms=2, color="tab:blue", label=f"{len(pos)} nodes",
+            zorder=2)
     ax.plot([], [], "-", color="tab:red", label=f"{int(gap.sum())} non-consecutive links")
     ax.set_xlabel("east (m)")
     ax.set_ylabel("north (m)")
