@@ -128,11 +128,19 @@ async def _run_once(args: argparse.Namespace, fine_wait: str, port: int) -> dict
             await asyncio.sleep(0.01)
 
     async def sky() -> None:
+        next_t = time.monotonic()
         while True:
-            # random phase relative to the publisher: uniform around the nominal sample period
-            await asyncio.sleep(rng.uniform(0.5, 1.5) / args.sky_hz)
+            if args.sky_timing == "random":
+                # random phase relative to the publisher: uniform around the nominal period
+                await asyncio.sleep(rng.uniform(0.5, 1.5) / args.sky_hz)
+            else:
+                # a sensor on its own crystal: a fixed period, arrival jitter from the loop
+                next_t += 1.0 / args.sky_hz
+                await asyncio.sleep(max(0.0, next_t - time.monotonic()))
             t_arrival = time.monotonic()
             hf.correct(t_arrival, truth(t_arrival), SKY_VAR_RAD2)
+            if args.phase_lock:
+                pub.phase_lock(time.monotonic())
             if math.isnan(state["arrival"]):
                 state["arrival"] = t_arrival  # the oldest sample not yet published
 
@@ -218,11 +226,16 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rate", type=float, default=50.0, help="publishing rate (Hz), e.g. 50 or 200")
     ap.add_argument("--seconds", type=float, default=10.0)
-    ap.add_argument("--sky-hz", type=float, default=20.0, help="simulated skylight sample rate")
+    ap.add_argument("--sky-hz", type=float, default=10.0,
+                    help="simulated skylight sample rate (a divisor of --rate locks best)")
     ap.add_argument("--fine-wait", default="spin", choices=("spin", "busy", "none", "all"))
     ap.add_argument("--switch-interval", type=float, default=None,
                     help="sys.setswitchinterval (s); Python's default is 0.005")
     ap.add_argument("--no-core", action="store_true", help="no navigator worker thread")
+    ap.add_argument("--sky-timing", default="fixed", choices=("fixed", "random"),
+                    help="skylight samples at a fixed period (a real sensor) or random phase")
+    ap.add_argument("--no-phase-lock", dest="phase_lock", action="store_false",
+                    help="do not lock the publisher's phase to the skylight samples")
     args = ap.parse_args()
     if args.switch_interval is not None:
         sys.setswitchinterval(args.switch_interval)

@@ -60,6 +60,10 @@ MAX_RATE_HZ = 400.0
 # Wake this long before a deadline and wait the remainder finely: covers asyncio's ~1 ms timer
 # granularity plus a margin for a loaded machine (measured: benchmarks/publisher_latency.py).
 DEFAULT_SPIN_GUARD_S = 0.0015
+# Phase lock (see FixedRatePublisher.phase_lock): tick this long after a skylight fix arrives, and
+# never move the grid by more than this per fix (it bounds the period deviation it causes).
+DEFAULT_LOCK_LEAD_S = 0.0005
+DEFAULT_LOCK_MAX_STEP_S = 0.0002
 
 
 @dataclass(frozen=True)
@@ -216,6 +220,7 @@ class FixedRatePublisher:
         self._lateness = _Ring(stats_window)
         self._period = _Ring(stats_window)
         self._last_tick: tuple[int, float] | None = None  # (index, start time)
+        self._phase_steps = 0
         self._last_now = -math.inf  # latest clock reading, to see a clock step back
 
     # ------------------------------------------------------------------ lifecycle
@@ -254,6 +259,29 @@ class FixedRatePublisher:
     def next_index(self) -> int:
         """Index of the next deadline; every earlier one was either ticked or counted missed."""
         return self._k
+
+    def phase_lock(self, t_event: float, lead_s: float = DEFAULT_LOCK_LEAD_S,
+                   gain: float = 0.3, max_step_s: float = DEFAULT_LOCK_MAX_STEP_S) -> float:
+        """Nudge the deadline grid so that a tick falls ``lead_s`` after a periodic event.
+
+        Called with the arrival time of each skylight fix, this phase-locks the fixed-rate stream
+        to the sensor: the fix then leaves in the very next tick, ``lead_s`` later, instead of
+        waiting up to a whole period. The rate stays exactly ``rate_hz``; only the phase moves,
+        by at most ``max_step_s`` per event (so no period changes by more than that), towards
+        ``gain`` times the phase error. Returns the step applied (s). Events at a rate that is not
+        a divisor of ``rate_hz`` simply keep nudging back and forth within ``max_step_s``.
+        """
+        if not self.running or not math.isfinite(t_event):
+            return 0.0
+        p = self.period_s
+        d = self.deadline(self._k)
+        err = ((t_event + lead_s - d + 0.5 * p) % p) - 0.5 * p  # in [-p/2, p/2)
+        # the first event snaps the phase (one shortened or lengthened period, at start-up);
+        # afterwards the grid only creeps, so the stream stays regular
+        step = err if self._phase_steps == 0 else max(-max_step_s, min(max_step_s, gain * err))
+        self.t0 += step
+        self._phase_steps += 1
+        return step
 
     def deadline(self, k: int) -> float:
         """Clock time (s) of deadline ``k``."""

@@ -174,6 +174,7 @@ class Supervisor:
             self.filter,
             float(site["latitude_deg"]),
             float(site["longitude_deg"]),
+            on_fix=self._on_fix,
         )
 
     def _warm_up(self) -> None:
@@ -340,6 +341,13 @@ class Supervisor:
                 self.sky.time_hold_until = t.t_mono + UTC_SETTLE_S
         self.utc = t
         self.sky.utc = t
+
+    def _on_fix(self, fix: Any, t: float) -> None:
+        """A skylight reading was solved: lock the publisher's phase to the sensor, so a valid
+        fix leaves in the very next tick (docs/publisher.md)."""
+        pub = getattr(self, "publisher", None)
+        if pub is not None and fix.valid:
+            pub.phase_lock(time.monotonic())
 
     def _on_attitude(self, a: AttitudeSample) -> None:
         self.attitude = a

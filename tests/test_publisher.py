@@ -168,3 +168,28 @@ def test_rate_outside_1_to_400_hz_is_rejected(rate):
 def test_sink_names_must_match_sinks():
     with pytest.raises(ParameterError):
         FixedRatePublisher(10.0, estimate, [print, print], sink_names=["a"])
+
+
+def test_phase_lock_moves_the_grid_towards_the_event_and_only_creeps_after_the_first() -> None:
+    """The deadline grid is pulled to event + lead: snapped on the first event, then in steps
+    no larger than max_step (so no period changes by more than that); the rate is unchanged."""
+
+    async def scenario() -> None:
+        pub = FixedRatePublisher(50.0, lambda t: None, [])
+        pub.start(t0=time.monotonic() + 10.0)  # far ahead: no tick runs during the test
+        p = pub.period_s
+        d0 = pub.deadline(pub.next_index)
+        event = d0 - 0.0073  # 7.3 ms before a deadline
+        step = pub.phase_lock(event, lead_s=0.0005)
+        assert step == pytest.approx(-0.0073 + 0.0005, abs=1e-12)  # snapped
+        gap = (pub.deadline(pub.next_index) - (event + 0.0005)) % p
+        assert gap == pytest.approx(0.0, abs=1e-9)
+        # a later event 3 ms off: only max_step per event, towards it
+        later = pub.deadline(pub.next_index) + 0.003
+        for _ in range(5):
+            s = pub.phase_lock(later, lead_s=0.0, gain=1.0, max_step_s=0.0002)
+            assert s == pytest.approx(0.0002)
+        assert pub.deadline(pub.next_index + 1) - pub.deadline(pub.next_index) == pytest.approx(p)
+        await pub.stop()
+
+    asyncio.run(scenario())
