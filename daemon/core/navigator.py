@@ -67,6 +67,7 @@ class FrameInput:
     speed_mps: float | None = None
     climb_mps: float | None = None
     t_s: float = 0.0
+    tag: int = -1  # stored with a new template (e.g. the frame index); -1: the template's id
 
 
 @dataclass(frozen=True)
@@ -143,7 +144,7 @@ class Navigator:
         # Heading gate of the template search: two views overlap by at least half the image (the
         # store's minimum overlap) only when their headings differ by less than half the field of
         # view; the search window widens that by its own half-width.
-        self._heading_gate = 0.5 * p.camera_fov_rad + (p.offset_window_px + 1) / p.k_px_per_rad
+        self.heading_gate_rad = 0.5 * p.camera_fov_rad + (p.offset_window_px + 1) / p.k_px_per_rad
         # network cells stored with each template, for view-cell injection (3.3); row = template id
         self._tmpl_cells = _Rows(5)
         self._prev_profile: np.ndarray | None = None
@@ -256,13 +257,19 @@ class Navigator:
             norm = patch_normalize(small, p.patch_size)
             profile = scanline_profile(norm)
             query = self.templates.make_template(norm)
+        if profile is not None and not np.any(np.abs(query) > 1e-6):
+            # a featureless view (a dark tunnel, a lens cap) normalises to zeros and would match
+            # every other featureless view: no visual input this frame
+            profile = None
+            small = None
+        if profile is not None:
             if p.mode == "absolute" and sky_ok:
                 res = self.templates.match_absolute(
                     query,
                     psi_meas,
                     p.k_px_per_rad,
                     p.offset_window_px,
-                    self._heading_gate,
+                    self.heading_gate_rad,
                     fallback_rho=p.baseline_shift_px,
                 )
             else:
@@ -271,7 +278,7 @@ class Navigator:
             if res.id >= 0 and res.distance < p.vt_threshold:
                 tmpl_id = res.id
             else:
-                tag = len(self.templates)
+                tag = inp.tag if inp.tag >= 0 else len(self.templates)
                 store_heading = psi_meas if sky_ok else self._heading
                 tmpl_id = self.templates.add(query, store_heading, tag)
                 tmpl_new = True

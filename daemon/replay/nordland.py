@@ -88,7 +88,8 @@ def read_season(folder: Path, season: str, skip: SkipCounter) -> list[dict[str, 
                     "frame": int(_float(path, i, "frame", rec["frame"])),
                     "image": folder / rec["image"],
                     "t": t,
-                    "course_deg": _float(path, i, "course_deg", rec["course_deg"]),
+                    # an empty course is a GPS outage: the emulated compass is invalid there
+                    "course_deg": _float(path, i, "course_deg", rec["course_deg"] or "nan"),
                     "speed_mps": speed,
                     "x_m": _float(path, i, "x_m", rec["x_m"]),
                     "y_m": _float(path, i, "y_m", rec["y_m"]),
@@ -153,7 +154,8 @@ def iter_nordland(
             course = math.radians(float(row["course_deg"]))  # type: ignore[arg-type]
             noise = math.radians(heading_noise_deg) * float(rng.standard_normal())
             dark = bool(row["dark"])
-            heading = math.nan if dark else (course + noise) % (2 * math.pi)
+            valid = not dark and math.isfinite(course)
+            heading = (course + noise) % (2 * math.pi) if valid else math.nan
             yield NordlandFrame(
                 season=season,
                 frame=int(row["frame"]),
@@ -162,7 +164,7 @@ def iter_nordland(
                 speed_mps=speed,
                 course_rad=course,
                 heading_rad=heading,
-                heading_valid=not dark,
+                heading_valid=valid,
                 dark=dark,
                 x_east_m=float(row["x_m"]),
                 y_north_m=float(row["y_m"]),  # type: ignore[arg-type]
