@@ -120,8 +120,9 @@ def cmd_run(args: argparse.Namespace) -> int:
 
         out = Path(args.out)
         status = _StatusLine(sys.stderr) if sys.stderr.isatty() or args.status_line else None
+        seed = int(cfg["simulation"]["seed"] if args.seed is None else args.seed)
         summary = asyncio.run(
-            run_simulated(cfg, out, args.duration, int(args.seed), on_status=status)
+            run_simulated(cfg, out, args.duration, seed, on_status=status)
         )
         if status is not None:
             status.done()
@@ -223,7 +224,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="stop after this many seconds (default: run until SIGTERM; 60 with --simulate)",
     )
     r.add_argument("--out", default="skynav-sim", help="--simulate: folder for map and summary")
-    r.add_argument("--seed", type=int, default=1, help="--simulate: world and noise seed")
+    r.add_argument("--seed", type=int, default=None,
+                   help="--simulate: world and noise seed (default: simulation.seed)")
     r.add_argument("--status-line", action="store_true", help="print the status line every second")
     r.set_defaults(func=cmd_run)
 

@@ -137,7 +137,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         ),
     },
     "skylight": {
-        "source": Key("serial", _choice("serial", "simulated", "none"), "where readings come from"),
+        "source": Key("serial", _choice("serial", "none"), "where readings come from"),
         "port": Key("/dev/skylight", _str, "serial device (see systemd/99-skylight.rules)"),
         "baud": Key(115200, _num(1200, 4_000_000, integer=True), "serial baud rate"),
         "stall_timeout_s": Key(1.0, _num(0.05, 60), "no valid sentence for this long = stalled"),
@@ -199,7 +199,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
     "publisher": {
         "rate_hz": Key(50.0, _num(1, 400), "fixed output rate (Hz)"),
         "max_propagation_s": Key(
-            2.0, _num(0, 60), "how long the gyro may carry the heading without a sky fix"
+            2.0, _num(0.05, 9.0), "how long the gyro may carry the heading without a sky fix "
+            "(below the 10 s a UTC step holds the sun)"
         ),
     },
     "map": {

@@ -188,6 +188,14 @@ class HeadingFilter:
 
     # ------------------------------------------------------------------ state
 
+    def restart(self) -> None:
+        """Forget the heading (invalid until the next fix); ``reset_counter`` steps if there was
+        one. For an input known to have been wrong, e.g. after a step of the UTC time."""
+        had_fix = self._have_fix
+        self._restart()
+        if had_fix:
+            self.reset_counter += 1
+
     def _restart(self) -> None:
         # Knots of the gyro angle: time (s), G (rad, unwrapped), cumulative process variance Q
         # (rad^2, only differences matter) and the rate (rad/s) at each rate sample.

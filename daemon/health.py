@@ -23,7 +23,8 @@ PROVIDES = {
     Degraded.AMBIGUOUS: "no valid heading until the polarization ambiguity is resolved",
     Degraded.NO_FIX: "no valid heading (the sun position needs UTC time and a position)",
     Degraded.NO_CAMERA: "heading; no new map nodes, pose by dead reckoning only",
-    Degraded.NO_ATTITUDE: "heading without tilt compensation or gyro propagation",
+    Degraded.NO_ATTITUDE: "heading taken as level, with the variance of an unknown 5-degree tilt; "
+    "no gyro propagation",
     Degraded.AUTOPILOT_LOST: "Zenoh outputs only; MAVLink resumes when the autopilot returns",
     Degraded.MAP_STORE: "the map is kept in memory; writes are retried",
     Degraded.STARTING: "nothing fusable yet",

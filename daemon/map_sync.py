@@ -46,10 +46,12 @@ class Batch:
 
 @dataclass(frozen=True)
 class SyncResult:
-    """What one write committed: new node ids, moved node ids, and whether the store is healthy."""
+    """What one write committed, as rows copied in the core thread (so they can be reported
+    without touching the live map): new nodes (id, pose (4,), template id, created t), moved
+    nodes (id, pose (4,)), and whether the store is healthy."""
 
-    new_nodes: tuple[int, ...]
-    moved_nodes: tuple[int, ...]
+    new_nodes: tuple[tuple[int, np.ndarray, int, float], ...]
+    moved_nodes: tuple[tuple[int, np.ndarray], ...]
     ok: bool
 
 
@@ -62,7 +64,8 @@ class MapSync:
         self._n_e = store.n_edges
         self._pos = np.zeros((0, 3))  # positions as last collected
         self._failed = False
-        self._unreported: list[int] = []  # nodes of failed batches: reported once committed
+        # nodes of failed batches, reported once a later write commits them
+        self._unreported: list[tuple[int, np.ndarray, int, float]] = []
 
     def attach(self, nav: Navigator) -> None:
         """Start from a map just loaded from the store (nothing to write yet)."""
@@ -114,14 +117,15 @@ class MapSync:
             if not self._failed:
                 log.error("map store: %s; the map is kept in memory and writes are retried", exc)
             self._failed = True
-            self._unreported += [n[0] for n in b.nodes]
+            self._unreported += [(n[0], n[1], n[2], n[5]) for n in b.nodes]
             return SyncResult((), (), False)
         if self._failed:
             log.info("map store: writes succeed again")
         self._failed = False
-        new = tuple(self._unreported + [n[0] for n in b.nodes])
+        new = tuple(self._unreported + [(n[0], n[1], n[2], n[5]) for n in b.nodes])
         self._unreported = []
-        return SyncResult(new, tuple(int(i) for i in b.moved_ids), True)
+        moved = tuple((int(i), p) for i, p in zip(b.moved_ids, b.moved_pos, strict=True))
+        return SyncResult(new, moved, True)
 
     @property
     def healthy(self) -> bool:

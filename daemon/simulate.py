@@ -122,11 +122,17 @@ def node_errors(rig: SimRig, sup: Supervisor) -> np.ndarray:
     the rover's start, so the truth is taken relative to the start position."""
     pos = sup.nav.map.positions()
     created = sup.nav.map.to_arrays()["created_t"]
-    t0 = rig.sim.truth(0.0)
+    ok = np.isfinite(created)
+    if not ok.any():
+        return np.zeros(0)
+    # the map's origin is the rover's pose at its first frame, which is where node 0 stands
+    first = int(np.argmax(ok))
+    t0 = rig.sim.truth(float(created[first]) - rig.cfg.start_unix_s)
+    p0 = pos[first]
     out = []
-    for p, unix in zip(pos, created, strict=True):
+    for p, unix in zip(pos[ok], created[ok], strict=True):
         tr = rig.sim.truth(float(unix) - rig.cfg.start_unix_s)
-        out.append(math.hypot(p[0] - (tr.x_m - t0.x_m), p[1] - (tr.y_m - t0.y_m)))
+        out.append(math.hypot(p[0] - p0[0] - (tr.x_m - t0.x_m), p[1] - p0[1] - (tr.y_m - t0.y_m)))
     return np.array(out)
 
 
@@ -137,10 +143,14 @@ def plot_map(rig: SimRig, sup: Supervisor, path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     created = sup.nav.map.to_arrays()["created_t"]
-    t_end = float(created.max()) - rig.cfg.start_unix_s if created.size else rig.sim.duration_s
+    t_end = (float(np.nanmax(created)) - rig.cfg.start_unix_s if np.isfinite(created).any()
+             else rig.sim.duration_s)
     t = np.linspace(0.0, max(t_end, 1.0), 2000)
-    t0 = rig.sim.truth(0.0)
-    truth = np.array([(tr.x_m - t0.x_m, tr.y_m - t0.y_m) for tr in (rig.sim.truth(x) for x in t)])
+    ok = np.isfinite(created)
+    t_first = float(created[ok][0]) - rig.cfg.start_unix_s if ok.any() else 0.0
+    t0 = rig.sim.truth(t_first)
+    truth = np.array([(tr.x_m - t0.x_m, tr.y_m - t0.y_m)
+                      for tr in (rig.sim.truth(x) for x in t if x >= t_first)])
     pos = sup.nav.map.positions()
     edges = sup.nav.map.edges()
     fig, ax = plt.subplots(figsize=(6, 6), dpi=100)

@@ -8,6 +8,7 @@ the fixed-rate publisher without waiting for the camera-rate core step.
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -80,6 +81,7 @@ class SkyPipeline:
         fallback_lat_deg: float = math.nan,
         fallback_lon_deg: float = math.nan,
         on_fix: Callable[[HeadingFix, float], None] | None = None,
+        max_age_s: float = 0.5,
     ) -> None:
         self.mounts = mounts
         self.index = {m.unit: i for i, m in enumerate(mounts)}
@@ -103,12 +105,16 @@ class SkyPipeline:
         self.last_fix: HeadingFix | None = None
         self.last_fix_t = -math.inf
         self.time_hold_until = -math.inf  # after a UTC step: no sun until this monotonic time
+        self.attitude_max_age_s = 1.0
+        self.max_age_s = max_age_s
+        self.unknown_tilt_sigma_rad = math.radians(5.0)
         self.counts = {
             "readings": 0,
             "fixes_valid": 0,
             "fixes_invalid": 0,
             "no_time": 0,
             "no_position": 0,
+            "stale": 0,
         }
 
     # ------------------------------------------------------------------ context
@@ -127,6 +133,9 @@ class SkyPipeline:
     def on_sample(self, s: PolarizationSample) -> None:
         i = self.index.get(s.unit)
         if i is None:
+            return
+        if time.monotonic() - s.t_mono > self.max_age_s:
+            self.counts["stale"] += 1  # a backlog after a stall: old skies are not headings now
             return
         if self._t_ms is not None and s.t_sensor_ms != self._t_ms:
             self._solve()
@@ -158,8 +167,12 @@ class SkyPipeline:
             self.last_fix_t = t
             return
         att = self.attitude
-        roll = att.roll if att is not None else 0.0
-        pitch = att.pitch if att is not None else 0.0
+        tilt_known = att is not None and t - att.t_mono <= self.attitude_max_age_s
+        # without a fresh attitude the sensor is taken as level, and the fix's variance grows by
+        # what an unknown tilt of up to `unknown_tilt_sigma_rad` does to the heading (order 1:1 at
+        # a mid-height sun), so an autopilot loss never makes a falsely confident heading
+        roll = att.roll if tilt_known else 0.0  # type: ignore[union-attr]
+        pitch = att.pitch if tilt_known else 0.0  # type: ignore[union-attr]
         prior, prior_sigma = math.nan, math.nan
         h, var, valid, _ = self.filter.estimate(t)
         if valid:
@@ -175,7 +188,8 @@ class SkyPipeline:
         self.last_fix_t = t
         if fix.valid:
             self.counts["fixes_valid"] += 1
-            self.filter.correct(t, fix.psi_rad, fix.variance_rad2)
+            var = fix.variance_rad2 + (0.0 if tilt_known else self.unknown_tilt_sigma_rad**2)
+            self.filter.correct(t, fix.psi_rad, var)
         else:
             self.counts["fixes_invalid"] += 1
         if self.on_fix is not None:

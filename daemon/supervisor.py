@@ -33,7 +33,8 @@ from skynav.drivers.samples import AttitudeSample, CameraFrame, GnssFix, UtcTime
 from skynav.drivers.skylight_serial import SkylightSerialDriver
 
 from .config import Config
-from .core.compass import CompassParams
+from .core.compass import CompassParams, SkyCompass
+from .core.errors import ParameterError
 from .core.navigator import FrameInput, HeadingInput, Navigator, StepOutput
 from .estimates import Degraded, MapEdge, MapNode, NavEstimate
 from .heading_filter import HeadingFilter
@@ -54,6 +55,7 @@ GNSS_SPEED_MAX_AGE_S = 1.0
 MIN_PLAUSIBLE_UNIX_S = 1_577_836_800.0  # 2020-01-01: anything earlier is a boot clock
 UTC_JUMP_S = 2.0
 UTC_SETTLE_S = 10.0
+MAP_SNAPSHOT_PERIOD_S = 2.0  # the Zenoh map query answers with a copy at most this old
 
 
 class StartupError(RuntimeError):
@@ -120,9 +122,11 @@ class Supervisor:
         self.store: MapStore | None = None
         self.camera: CameraSource | None = None
         self.sensor: SkylightSerialDriver | None = None
+        self.imu: Any = None
         self.exit_code = 0
         self.utc_jumps = 0
         self._shutting_down = False
+        self._late_batches: list[Batch] = []
         self._bad_time_logged = False
 
     # ------------------------------------------------------------------ building
@@ -160,7 +164,11 @@ class Supervisor:
         else:
             log.info("map %s: new map", map_path)
         self.sync.attach(self.nav)
-        self.filter = HeadingFilter(max_propagation_s=float(cfg["publisher"]["max_propagation_s"]))
+        try:
+            self.filter = HeadingFilter(
+                max_propagation_s=float(cfg["publisher"]["max_propagation_s"]))
+        except ParameterError as exc:
+            raise StartupError(f"configuration: {exc}") from None
         sky = cfg["skylight"]
         params = CompassParams(
             min_dop=float(sky["min_dop"]),
@@ -175,6 +183,7 @@ class Supervisor:
             float(site["latitude_deg"]),
             float(site["longitude_deg"]),
             on_fix=self._on_fix,
+            max_age_s=float(sky["max_age_s"]),
         )
 
     def _warm_up(self) -> None:
@@ -185,18 +194,12 @@ class Supervisor:
         for k in range(3):
             scratch.step(FrameInput(img, 0.1, HeadingInput(0.1 * k, 1e-4, True), speed_mps=1.0))
         scratch.step(FrameInput(img, 0.1, HeadingInput(), speed_mps=1.0))
+        # a throwaway compass too: the live one keeps its ambiguity-tracking state
         nan = float("nan")
-        self.sky.compass.update(
-            1.65e9,
-            45.0,
-            8.0,
-            np.zeros(len(self.sky.mounts)),
-            np.full(len(self.sky.mounts), 0.5),
-            0.0,
-            0.0,
-            nan,
-            nan,
-        )
+        c = self.sky.compass
+        k = len(self.sky.mounts)
+        SkyCompass(c.d, c.r1, c.r2, c.unit_weights, c.params).update(
+            1.65e9, 45.0, 8.0, np.zeros(k), np.full(k, 0.5), 0.0, 0.0, nan, nan)
         log.info("core ready in %.2f s", time.perf_counter() - t0)
 
     # ------------------------------------------------------------------ running
@@ -292,6 +295,14 @@ class Supervisor:
                 stall_timeout_s=float(sky["stall_timeout_s"]),
             )
             self._tasks.append(asyncio.create_task(self.sensor.run(), name="skylight"))
+        att = self.cfg["attitude"]
+        if att["source"] == "imu":
+            # a local IMU: roll/pitch for tilt compensation and the body rates for propagation;
+            # the autopilot's ATTITUDE is then not used (one attitude source, never two)
+            from skynav.drivers.imu_mpu6050 import ImuDriver
+
+            self.imu = ImuDriver(int(att["i2c_bus"]), int(att["i2c_address"]))
+            self._tasks.append(asyncio.create_task(self._imu_loop(), name="imu"))
         self.camera = self.camera_factory()
         if self.camera is not None:
             self._tasks.append(asyncio.create_task(self._camera_loop(), name="camera"))
@@ -339,6 +350,8 @@ class Supervisor:
                             "for %.0f s", jump, t.source, UTC_SETTLE_S)
                 self.utc_jumps += 1
                 self.sky.time_hold_until = t.t_mono + UTC_SETTLE_S
+                # the heading held so far may come from the wrong sun: drop it (invalid now)
+                self.filter.restart()
         self.utc = t
         self.sky.utc = t
 
@@ -349,7 +362,25 @@ class Supervisor:
         if pub is not None and fix.valid:
             pub.phase_lock(time.monotonic())
 
+    async def _imu_loop(self) -> None:
+        """The IMU driver reconnects by itself; an IMU that cannot be opened at all (no bus, wrong
+        chip) is one log line and the no_attitude mode, then a retry every 10 s."""
+        from skynav.drivers.imu_mpu6050 import ImuError
+
+        while not self._stop.is_set():
+            try:
+                await self.imu.run(self._on_local_attitude)
+            except (ImuError, OSError) as exc:
+                log.error("imu: %s; retrying in 10 s", exc)
+                await asyncio.sleep(10.0)
+
+    def _on_local_attitude(self, a: AttitudeSample) -> None:
+        self.attitude = a
+        self.sky.on_attitude(a)
+
     def _on_attitude(self, a: AttitudeSample) -> None:
+        if self.cfg["attitude"]["source"] != "autopilot":
+            return
         self.attitude = a
         self.sky.on_attitude(a)
 
@@ -387,24 +418,40 @@ class Supervisor:
             dt,
             heading,
             speed_mps=speed,
-            t_s=unix if math.isfinite(unix) else frame.t_mono,
+            t_s=unix,  # node creation times are UTC; NaN (unknown) rather than another clock
         )
 
-    def _core_step(self, inp: FrameInput, t_mono: float) -> tuple[StepOutput, Batch | None, float]:
+    def _core_step(
+        self, inp: FrameInput, t_mono: float
+    ) -> tuple[StepOutput, Batch | None, float, tuple[list[MapNode], list[MapEdge]] | None]:
+        """Runs in the core thread, the only thread that touches the navigator's arrays."""
         t0 = time.perf_counter()
         out = self.nav.step(inp, timer=time.perf_counter)
         batch = self.sync.collect(self.nav)
+        if batch is not None:
+            self._map_dirty = True
+        snapshot = None
+        now = time.monotonic()
+        if self._map_dirty and now - self._last_map_publish > MAP_SNAPSHOT_PERIOD_S:
+            snapshot = self._map_snapshot_rows()
+            self._map_dirty = False
+            self._last_map_publish = now
         self.watchdog.beat("core")
-        return out, batch, (time.perf_counter() - t0) * 1e3
+        return out, batch, (time.perf_counter() - t0) * 1e3, snapshot
 
     def _core_done(self, fut: Any) -> None:
         self._core_busy = False
         try:
-            out, batch, ms = fut.result()
+            out, batch, ms, snapshot = fut.result()
         except Exception:  # a bug in the core: log it once per occurrence, keep the daemon alive
             log.exception("core step failed")
             return
-        if batch is not None and not self._shutting_down:  # else the final flush writes it
+        if snapshot is not None:
+            self.map_snapshot.update(*snapshot)
+        if batch is not None and self._shutting_down:
+            self._late_batches.append(batch)  # written by _shutdown, before its final collect
+            batch = None
+        if batch is not None:
             loop = asyncio.get_running_loop()
             wfut = loop.run_in_executor(self._writer_exec, self.sync.write, batch)
             wfut.add_done_callback(lambda f: loop.call_soon_threadsafe(self._written, f))
@@ -428,26 +475,15 @@ class Supervisor:
         except Exception:
             log.exception("map write failed")
             return
-        if sync.new_nodes or sync.moved_nodes:
-            self._map_dirty = True
-            if self.zenoh is not None:
-                for i in sync.new_nodes:
-                    self._publish_node(i, "created")
-                for i in sync.moved_nodes[:50]:  # a big relaxation: the map query has the rest
-                    self._publish_node(i, "moved")
+        if self.zenoh is None:
+            return
+        for i, pos, tid, t in sync.new_nodes:
+            self._publish_node(MapNode(i, *(float(v) for v in pos), tid, t), "created")
+        for i, pos in sync.moved_nodes[:50]:  # a big relaxation: the map query has the rest
+            self._publish_node(MapNode(i, *(float(v) for v in pos), -1, math.nan), "moved")
 
-    def _publish_node(self, i: int, event: str) -> None:
+    def _publish_node(self, node: MapNode, event: str) -> None:
         assert self.zenoh is not None
-        n = self.nav.map.node(i)
-        node = MapNode(
-            i,
-            float(n.x),
-            float(n.y),
-            float(n.z),
-            float(n.psi),
-            int(n.template_id),
-            float(n.created_t),
-        )
         try:
             self.zenoh.publish_node(node, event, time.monotonic())
         except Exception as exc:  # noqa: BLE001 - an output fault must not stop the loop
@@ -515,30 +551,40 @@ class Supervisor:
         period = 1.0
         next_t = time.monotonic()
         while not self._stop.is_set():
-            now = time.monotonic()
-            self.watchdog.beat("loop")
-            if not self._core_busy:
-                # an idle core (no camera frames) is alive; only a step that never returns is stuck
-                self.watchdog.beat("core")
-            self.degraded = self.health.evaluate(self._health_inputs(now), now - self._t_start)
-            if self.mav_out is not None:
-                est = self._estimate(now)
-                with contextlib.suppress(Exception):
-                    self.mav_out.send_heartbeat(self.degraded, est.heading_valid)
-            text = self._status_text()
-            self.notifier.status(text)
-            if self.zenoh is not None:
-                with contextlib.suppress(Exception):
-                    self.zenoh.publish_status(now, self.degraded, self._counters(), text)
-                if self._map_dirty and now - self._last_map_publish > 2.0:
-                    self._update_map_snapshot()
-                    self._last_map_publish = now
-            if self.on_status is not None:
-                self.on_status(text)
+            try:
+                self._housekeeping_tick(time.monotonic())
+            except Exception:  # a fault here must not silently end the health reporting
+                log.exception("housekeeping failed; continuing")
             next_t += period
             await asyncio.sleep(max(0.0, next_t - time.monotonic()))
 
-    def _update_map_snapshot(self) -> None:
+    def _housekeeping_tick(self, now: float) -> None:
+        self.watchdog.beat("loop")
+        if not self._core_busy:
+            # an idle core (no camera frames) is alive; only a step that never returns is stuck
+            self.watchdog.beat("core")
+        self.degraded = self.health.evaluate(self._health_inputs(now), now - self._t_start)
+        est = self._estimate(now)
+        if self.mav_out is not None:
+            self.mav_out.send_heartbeat(self.degraded, est.heading_valid)
+        text = self._status_text()
+        self.notifier.status(text)
+        if self.zenoh is not None:
+            self.zenoh.publish_status(now, self.degraded, self._counters(), text)
+        if self.store is not None and (self.store.pending or not self.sync.healthy) \
+                and not self._shutting_down:
+            # rows queued by a failed write: retry even while nothing new is mapped
+            asyncio.get_running_loop().run_in_executor(self._writer_exec, self._retry_flush)
+        if self.on_status is not None:
+            self.on_status(text)
+
+    def _retry_flush(self) -> None:
+        assert self.store is not None
+        with contextlib.suppress(MapStoreError):
+            self.store.flush()
+
+    def _map_snapshot_rows(self) -> tuple[list[MapNode], list[MapEdge]]:
+        """The whole map as immutable records (core thread: the arrays cannot change meanwhile)."""
         a = self.nav.map.to_arrays()
         pos = a["pos"]
         nodes = [
@@ -559,8 +605,7 @@ class Supervisor:
                 a["edge_src"], a["edge_dst"], a["edge_delta"], a["edge_bearing"], strict=True
             )
         ]
-        self.map_snapshot.update(nodes, edges)
-        self._map_dirty = False
+        return nodes, edges
 
     def _counters(self) -> dict[str, int]:
         c: dict[str, int] = {
@@ -600,16 +645,29 @@ class Supervisor:
         if self.camera is not None:
             with contextlib.suppress(Exception):
                 await asyncio.wait_for(self.camera.close(), 1.0)
+        if self.imu is not None:
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(self.imu.close(), 1.0)
         for t in self._tasks:
             t.cancel()
         for t in self._tasks:
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await asyncio.wait_for(t, 0.5)
-        self._core_exec.shutdown(wait=True)
+        # a core step in flight finishes (a few ms); a hung one must not hang the stop
+        loop = asyncio.get_running_loop()
+        core_idle = True
+        try:
+            await asyncio.wait_for(loop.run_in_executor(None, self._core_exec.shutdown, True), 1.5)
+        except TimeoutError:
+            core_idle = False
+            log.error("core step still running at shutdown; the map keeps what was committed")
+            self._core_exec.shutdown(wait=False)
         self._writer_exec.shutdown(wait=True)
         if self.store is not None:
             try:
-                batch = self.sync.collect(self.nav)
+                for late in self._late_batches:
+                    self.sync.write(late)
+                batch = self.sync.collect(self.nav) if core_idle else None
                 if batch is not None:
                     self.sync.write(batch)
                 self.store.flush()

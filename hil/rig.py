@@ -110,7 +110,6 @@ class SimRig:
     fake_autopilot: FakeAutopilot = field(init=False)
     mavlink_port: int = field(init=False)
     zenoh_port: int = field(init=False)
-    truth_log: list[Truth] = field(default_factory=list, init=False)
 
     def __post_init__(self) -> None:
         self.sim = RoverSim(self.cfg)
@@ -132,10 +131,7 @@ class SimRig:
 
     # ------------------------------------------------------------------ truth
     def truth(self, t_sim: float | None = None) -> Truth:
-        tr = self.sim.truth(self.clock.now() if t_sim is None else t_sim)
-        with self._lock:
-            self.truth_log.append(tr)
-        return tr
+        return self.sim.truth(self.clock.now() if t_sim is None else t_sim)
 
     def truth_at_mono(self, t_mono: float) -> Truth:
         """The truth at a host monotonic time (for scoring received messages)."""

@@ -663,7 +663,9 @@ class TopoMap:
         best, gc, hd, psi_w, tid = self._match(
             template_id, gc_centre, hd_centre, psi, params, template_distance
         )
-        t_f = _check_real("t", t, -math.inf, math.inf, True, True)
+        # NaN: the creation time is unknown (no UTC yet); anything else must be finite
+        t_f = math.nan if isinstance(t, float) and math.isnan(t) else _check_real(
+            "t", t, -math.inf, math.inf, True, True)
         previous = self._current
         if best >= 0 and previous >= 0 and self._s_work[previous] <= self._s_work[best]:
             best = previous  # a tie with the current node is no reason to move

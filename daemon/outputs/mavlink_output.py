@@ -105,8 +105,14 @@ def quality_from_variance(var_rad2: float) -> int:
 
 
 def system_status_for(degraded: Degraded, heading_valid: bool | None = None) -> int:
-    """MAV_STATE for the heartbeat: CRITICAL when the heading is unavailable, else ACTIVE."""
-    if heading_valid is False or degraded & HEADING_LOST:
+    """MAV_STATE for the heartbeat: CRITICAL when the heading is unavailable, else ACTIVE.
+
+    With ``heading_valid`` given, that alone decides, so that the heartbeat and the ODOMETRY stream
+    (sent exactly while the estimate is valid) never disagree; without it, the degraded flags do.
+    """
+    if heading_valid is not None:
+        return mavlink.MAV_STATE_ACTIVE if heading_valid else mavlink.MAV_STATE_CRITICAL
+    if degraded & HEADING_LOST:
         return mavlink.MAV_STATE_CRITICAL
     return mavlink.MAV_STATE_ACTIVE
 
