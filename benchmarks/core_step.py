@@ -82,6 +82,36 @@ def run(mode: str, n: int, frames, kind: str) -> dict[str, np.ndarray]:
     return res
 
 
+def matching_only(n: int, frames, kind: str) -> tuple[float, float, float, float]:
+    """Median ms of the template search alone (no image preprocessing), absolute vs baseline, on
+    the same store and the same queries: (absolute ms, baseline ms, abs comparisons, base cmp)."""
+    from skynav.core.templates import downsample, patch_normalize
+
+    nav = Navigator(NavParams(template_kind=kind))
+    prefill(nav, n, np.random.default_rng(1))
+    p = nav.params
+    queries = []
+    for st in frames[:100]:
+        small = downsample(st.image, p.template_height, p.template_width)
+        queries.append((nav.templates.make_template(patch_normalize(small, p.patch_size)),
+                        st.heading_rad))
+    ta, tb, ca, cb = [], [], [], []
+    for i, (q, h) in enumerate(queries):
+        t0 = time.perf_counter()
+        ra = nav.templates.match_absolute(q, h, p.k_px_per_rad, p.offset_window_px,
+                                          nav.heading_gate_rad, fallback_rho=p.baseline_shift_px)
+        t1 = time.perf_counter()
+        rb = nav.templates.match_baseline(q, p.baseline_shift_px)
+        t2 = time.perf_counter()
+        if i >= 5:
+            ta.append(t1 - t0)
+            tb.append(t2 - t1)
+            ca.append(ra.n_comparisons)
+            cb.append(rb.n_comparisons)
+    return (float(np.median(ta)) * 1e3, float(np.median(tb)) * 1e3, float(np.median(ca)),
+            float(np.median(cb)))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--frames", type=int, default=300)
@@ -111,9 +141,12 @@ def main() -> None:
         ratio = np.median(results["baseline"]["templates"]) / np.median(
             results["absolute"]["templates"]
         )
+        ma, mb, ca, cb = matching_only(n, frames, args.kind)
+        print(f"N={n:>6} matching alone: absolute {ma:.3f} ms ({ca:.0f} comparisons), baseline "
+              f"{mb:.3f} ms ({cb:.0f}); baseline/absolute = {mb / ma:.1f}x")
         print(
-            f"N={n:>6} template matching baseline/absolute = {ratio:.1f}x; map bytes/node "
-            f"{results['absolute']['bytes_per_node'][0]:.0f}"
+            f"N={n:>6} template stage incl. preprocessing baseline/absolute = {ratio:.1f}x; "
+            f"map bytes/node {results['absolute']['bytes_per_node'][0]:.0f}"
         )
 
 

@@ -5,7 +5,8 @@
 1. Start-to-READY: spawns ``skynav run --simulate`` with a NOTIFY_SOCKET this script listens on, and
    measures the time from spawn to ``READY=1``. The first run may compile (cold numba cache, in the
    ``NUMBA_CACHE_DIR`` given); the later runs show the warm-cache figure the target refers to.
-2. Resident memory after N nodes: a process runs the core over the simulated world until its map has N
+2. Resident memory after N nodes: a process runs the core over the simulated world until its map
+has N
    nodes (and N templates), writing them to a real SQLite map store, then reports VmRSS.
 """
 
@@ -77,7 +78,8 @@ for i, st in enumerate(sim.steps()):
     if nav.map.n_nodes >= n_target:
         break
 print(f"{nav.map.n_nodes} nodes, {len(nav.templates)} templates after {i + 1} frames "
-      f"({time.perf_counter() - t0:.0f} s): VmRSS {rss_mb():.0f} MB (after imports: {rss0:.0f} MB); "
+      f"({time.perf_counter() - t0:.0f} s): VmRSS {rss_mb():.0f} MB "
+      f"(after imports: {rss0:.0f} MB); "
       f"map arrays {nav.map.nbytes / nav.map.n_nodes:.0f} B/node")
 store.close()
 """

@@ -106,8 +106,13 @@ def _matching_degree_kernel(
     use_tdist: bool,
     out_s: np.ndarray,
     out_rev: np.ndarray,
+    ids: np.ndarray,
+    use_ids: bool,
 ) -> int:
-    """Fill out_s[:n] with S_i (5.3), out_rev[:n] with the reversed flags; return argmin or -1."""
+    """Fill out_s[:n] with S_i (5.3), out_rev[:n] with the reversed flags; return argmin or -1.
+
+    With ``use_ids`` only the nodes ``ids`` are evaluated and every other S is +inf (the caller
+    knows no other node can match)."""
     two_pi = 2.0 * math.pi
     inv_two_pi = 1.0 / two_pi
     gx, gy, gz = cur_gc[0], cur_gc[1], cur_gc[2]
@@ -120,7 +125,13 @@ def _matching_degree_kernel(
     w_h = mu_h / hd_scale
     best = -1
     best_s = math.inf
-    for i in range(n):
+    if use_ids:
+        for i in range(n):
+            out_s[i] = math.inf
+            out_rev[i] = False
+    m = ids.shape[0] if use_ids else n
+    for k in range(m):
+        i = ids[k] if use_ids else k
         # |wrap(psi - psi_i)|; the reversed test |wrap(psi - psi_i + pi)| equals pi minus it.
         off = _ring_distance(cur_psi, pos[i, 3], two_pi, inv_two_pi)
         rev = False
@@ -412,6 +423,7 @@ class TopoMap:
         self._current = -1
         self._disp = np.zeros(3)
         self._no_tdist = np.zeros(1)
+        self._no_ids = np.zeros(0, dtype=np.int64)
 
     # -- state ---------------------------------------------------------------------------------
 
@@ -607,8 +619,15 @@ class TopoMap:
         psi: float,
         params: TopoMapParams,
         template_distance: np.ndarray | None,
+        subset: bool = False,
     ) -> tuple[int, np.ndarray, np.ndarray, float, int]:
-        """Validate the inputs and fill the work arrays; return (best, gc, hd, psi, template id)."""
+        """Validate the inputs and fill the work arrays; return (best, gc, hd, psi, template id).
+
+        ``subset``: when the template term alone reaches s_max (mu_v >= s_max, no template
+        distances), no node of another template can match, so only the nodes of this template and
+        the current node are evaluated (the others get S = inf): O(matches) instead of O(nodes)
+        in the kernel. ``update`` uses it; ``matching_degree`` always evaluates every node.
+        """
         if not isinstance(params, TopoMapParams):
             raise ParameterError("params", params, "a TopoMapParams")
         tid = template_id
@@ -632,12 +651,18 @@ class TopoMap:
                     f"finite values >= 0, one per template id (length > {max(self._max_tid, tid)})",
                 )
             use_tdist = True
+        use_ids = subset and not use_tdist and params.mu_v >= params.s_max
+        ids = self._no_ids
+        if use_ids:
+            ids = np.flatnonzero(self._template_id[: self._n] == tid).astype(np.int64)
+            if self._current >= 0:
+                ids = np.append(ids, np.int64(self._current))
         best = _matching_degree_kernel(
             self._template_id, self._gc, self._hd, self._pos, self._n, int(tid), gc, hd, psi_w,
             self._gc_dims, self._hd_dims, float(params.mu_v), float(params.mu_g),
             float(params.mu_h), float(params.mu_psi), float(params.gc_scale),
             float(params.hd_scale), float(params.heading_gate), tdist, use_tdist,
-            self._s_work, self._rev_work,
+            self._s_work, self._rev_work, ids, use_ids,
         )
         return best, gc, hd, psi_w, int(tid)
 
@@ -661,7 +686,7 @@ class TopoMap:
         heading psi and linked from the current node (if any: see ``begin_session``).
         """
         best, gc, hd, psi_w, tid = self._match(
-            template_id, gc_centre, hd_centre, psi, params, template_distance
+            template_id, gc_centre, hd_centre, psi, params, template_distance, subset=True
         )
         # NaN: the creation time is unknown (no UTC yet); anything else must be finite
         t_f = math.nan if isinstance(t, float) and math.isnan(t) else _check_real(
