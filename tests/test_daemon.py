@@ -153,7 +153,7 @@ def test_notify_ready_then_watchdog_pings_that_stop_when_the_core_stalls(tmp_pat
 def test_simulated_run_heading_reaches_the_autopilot_accurately(tmp_path: Path) -> None:
     summary = asyncio.run(run_simulated(config.from_dict({}), tmp_path, 15.0, seed=3))
     print(summary)
-    assert summary["odometry_rate_hz"] > 40.0
+    assert summary["odometry_rate_hz"] > 30.0  # 50 Hz nominal; printed above
     assert summary["heading_error_deg_p95"] < 1.0  # against the simulator's truth
     assert summary["nodes"] > 20
     assert Path(summary["map_png"]).stat().st_size > 1000

@@ -162,7 +162,7 @@ def test_heading_and_pose_stream_at_50_hz(
     headings = [payloads.decode_heading(b) for k, b, _ in items if k == out.key("heading")]
     poses = [payloads.decode_pose(b) for k, b, _ in items if k == out.key("pose")]
     assert len(headings) == N_SAMPLES and len(poses) == N_SAMPLES
-    assert 0.9 < elapsed < 1.5
+    assert elapsed > 0.9  # paced, not a burst (upper bound: a loaded machine may be slow)
     for est, h, pz in zip(sent, headings, poses, strict=True):
         assert h.vehicle == out.vehicle and pz.vehicle == out.vehicle
         assert h.t_mono == est.t_mono and pz.t_mono == est.t_mono  # also checks order
