@@ -175,7 +175,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "enabled": Key(True, _bool, "talk to an autopilot"),
         "url": Key(
             "udpout:127.0.0.1:14550",
-            _str,
+            lambda v: None if isinstance(v, str) and v.split(":", 1)[0] in (
+                "udpin", "udpout", "serial") and v.count(":") == 2
+            else "udpin:HOST:PORT | udpout:HOST:PORT | serial:DEVICE:BAUD",
             "udpin:HOST:PORT | udpout:HOST:PORT | serial:DEVICE:BAUD",
         ),
         "profile": Key("px4", _choice("px4", "ardupilot"), "ODOMETRY frame conventions"),

@@ -27,12 +27,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from skynav.drivers.camera import CameraSource
-from skynav.drivers.mavlink_link import MavlinkLink
+from skynav.drivers.camera import CameraError, CameraSource
+from skynav.drivers.mavlink_link import LinkConfigError, MavlinkLink
 from skynav.drivers.samples import AttitudeSample, CameraFrame, GnssFix, UtcTime
 from skynav.drivers.skylight_serial import SkylightSerialDriver
 
-from .config import Config
+from .config import Config, ConfigError
 from .core.compass import CompassParams, SkyCompass
 from .core.errors import ParameterError
 from .core.navigator import FrameInput, HeadingInput, Navigator, StepOutput
@@ -250,23 +250,26 @@ class Supervisor:
         cfg = self.cfg
         if cfg["mavlink"]["enabled"]:
             mc = cfg["mavlink"]
-            self.mav = MavlinkLink(
-                mc["url"],
-                source_system=int(mc["system_id"]),
-                signing_key_path=mc["signing_key"] or None,
-                allow_unsigned=bool(mc["allow_unsigned"]),
-                autopilot_system=int(mc["system_id"]),
-                heartbeat_timeout_s=float(mc["link_timeout_s"]),
-                on_gnss=self._on_gnss,
-                on_time=self._on_time,
-                on_attitude=self._on_attitude,
-                on_link_change=lambda ok: log.log(
-                    logging.INFO if ok else logging.WARNING,
-                    "autopilot link %s",
-                    "up" if ok else "lost",
-                ),
-            )
-            await self.mav.start()
+            try:
+                self.mav = MavlinkLink(
+                    mc["url"],
+                    source_system=int(mc["system_id"]),
+                    signing_key_path=mc["signing_key"] or None,
+                    allow_unsigned=bool(mc["allow_unsigned"]),
+                    autopilot_system=int(mc["system_id"]),
+                    heartbeat_timeout_s=float(mc["link_timeout_s"]),
+                    on_gnss=self._on_gnss,
+                    on_time=self._on_time,
+                    on_attitude=self._on_attitude,
+                    on_link_change=lambda ok: log.log(
+                        logging.INFO if ok else logging.WARNING,
+                        "autopilot link %s",
+                        "up" if ok else "lost",
+                    ),
+                )
+                await self.mav.start()
+            except (LinkConfigError, OSError) as exc:  # bad url, unreadable signing key
+                raise StartupError(f"mavlink: {exc}") from None
             self.mav_out = MavlinkOutput(self.mav, mc["profile"], mc["message"])
         if cfg["zenoh"]["enabled"]:
             zc = cfg["zenoh"]
@@ -303,7 +306,12 @@ class Supervisor:
 
             self.imu = ImuDriver(int(att["i2c_bus"]), int(att["i2c_address"]))
             self._tasks.append(asyncio.create_task(self._imu_loop(), name="imu"))
-        self.camera = self.camera_factory()
+        try:
+            self.camera = self.camera_factory()
+        except (CameraError, ConfigError, ValueError, ImportError) as exc:
+            # the daemon still provides the heading; the mode says no_camera
+            log.error("camera: %s; running without a camera", exc)
+            self.camera = None
         if self.camera is not None:
             self._tasks.append(asyncio.create_task(self._camera_loop(), name="camera"))
 
