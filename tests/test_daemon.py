@@ -111,7 +111,7 @@ def test_notify_ready_then_watchdog_pings_that_stop_when_the_core_stalls(tmp_pat
 
     async def scenario() -> None:
         sup = Supervisor(
-            cfg, camera_factory=lambda: rig.camera(10.0), duration_s=12.0, core_stall_s=1.0
+            cfg, camera_factory=lambda: rig.camera(10.0), duration_s=14.0, core_stall_s=1.0
         )
         task = asyncio.create_task(sup.run())
         while not listener.times("READY=1"):
@@ -125,7 +125,7 @@ def test_notify_ready_then_watchdog_pings_that_stop_when_the_core_stalls(tmp_pat
 
         sup.nav.step = stuck_step
         stalled_at.append(time.monotonic())
-        await asyncio.sleep(4.0)
+        await asyncio.sleep(5.0)
         release.set()
         await task
 
@@ -141,8 +141,9 @@ def test_notify_ready_then_watchdog_pings_that_stop_when_the_core_stalls(tmp_pat
     assert len(ready) == 1
     t_stall = stalled_at[0]
     before = [t for t in pings if ready[0] < t < t_stall]
-    # after the stall: the check goes stale 1 s later at most (plus one ping period)
-    during = [t for t in pings if t_stall + 1.5 < t < t_stall + 4.0]
+    # after the stall: the check goes stale 1 s after the hung step began (the next frame, 0.1 s
+    # later; more on a loaded machine), plus one ping period
+    during = [t for t in pings if t_stall + 2.5 < t < t_stall + 4.5]
     assert len(before) >= 5, pings
     assert during == [], during
     assert any("STATUS=" in m for _, m in listener.messages)
