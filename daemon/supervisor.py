@@ -55,7 +55,11 @@ GNSS_SPEED_MAX_AGE_S = 1.0
 MIN_PLAUSIBLE_UNIX_S = 1_577_836_800.0  # 2020-01-01: anything earlier is a boot clock
 UTC_JUMP_S = 2.0
 UTC_SETTLE_S = 10.0
-MAP_SNAPSHOT_PERIOD_S = 2.0  # the Zenoh map query answers with a copy at most this old
+MAP_SNAPSHOT_PERIOD_S = 2.0
+# Position variance: a floor for the map's own resolution, plus a dead-reckoning drift of 2 % of
+# the distance since the last recognised place (1 sigma; E3 measured about 1 % on Nordland).
+POSITION_VAR_FLOOR_M2 = 1.0
+DEAD_RECKONING_DRIFT = 0.02  # the Zenoh map query answers with a copy at most this old
 
 
 class StartupError(RuntimeError):
@@ -73,6 +77,9 @@ class CoreState:
     loops: int = 0
     relocalizations: int = 0
     position_valid: bool = True
+    # metres driven since the position was last tied to the map (start or a recognised place):
+    # dead reckoning drifts with it, and so does the position variance that is reported
+    dead_reckoned_m: float = 0.0
     step_ms: list[float] = field(default_factory=list)
 
 
@@ -464,6 +471,8 @@ class Supervisor:
             wfut = loop.run_in_executor(self._writer_exec, self.sync.write, batch)
             wfut.add_done_callback(lambda f: loop.call_soon_threadsafe(self._written, f))
         c = self.core
+        if c.out is not None:
+            c.dead_reckoned_m += math.hypot(out.x_m - c.out.x_m, out.y_m - c.out.y_m)
         c.out, c.steps = out, c.steps + 1
         c.t_mono = time.monotonic()
         c.step_ms.append(ms)
@@ -471,6 +480,7 @@ class Supervisor:
             del c.step_ms[:500]
         if out.node_event in ("closed_loop", "revisited"):
             c.loops += out.node_event == "closed_loop"
+            c.dead_reckoned_m = 0.0
             if not c.position_valid:
                 c.position_valid = True
                 c.relocalizations += 1
@@ -517,7 +527,9 @@ class Supervisor:
             x_m=x,
             y_m=y,
             z_m=z,
-            position_var_m2=math.inf if not self.core.position_valid else 25.0,
+            position_var_m2=(math.inf if not self.core.position_valid else
+                             POSITION_VAR_FLOOR_M2
+                             + (DEAD_RECKONING_DRIFT * self.core.dead_reckoned_m) ** 2),
             position_valid=self.core.position_valid and out is not None,
             speed_mps=speed,
             yaw_rate_rps=self.filter.yaw_rate(t_now),
