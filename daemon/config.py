@@ -200,6 +200,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
     },
     "publisher": {
         "rate_hz": Key(50.0, _num(1, 400), "fixed output rate (Hz)"),
+        "fine_wait": Key("busy", _choice("busy", "spin", "none"),
+                         "last 1.5 ms before a tick: busy wait (tightest, ~8 % of a core), "
+                         "spin on the event loop, or none (docs/publisher.md)"),
         "max_propagation_s": Key(
             2.0, _num(0.05, 9.0), "how long the gyro may carry the heading without a sky fix "
             "(below the 10 s a UTC step holds the sun)"

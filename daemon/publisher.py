@@ -62,8 +62,8 @@ MAX_RATE_HZ = 400.0
 DEFAULT_SPIN_GUARD_S = 0.0015
 # Phase lock (see FixedRatePublisher.phase_lock): tick this long after a skylight fix arrives, and
 # never move the grid by more than this per fix (it bounds the period deviation it causes).
-DEFAULT_LOCK_LEAD_S = 0.0005
-DEFAULT_LOCK_MAX_STEP_S = 0.0002
+DEFAULT_LOCK_LEAD_S = 0.002
+DEFAULT_LOCK_MAX_STEP_S = 0.0001
 
 
 @dataclass(frozen=True)

@@ -232,6 +232,7 @@ class Supervisor:
                 self._estimate,
                 self._sinks(),
                 sink_names=self._sink_names(),
+                fine_wait=self.cfg["publisher"]["fine_wait"],
             )
             self.publisher.start()
             self._t_start = time.monotonic()
