@@ -261,7 +261,9 @@ class SkylightSerialDriver:
     def stop(self) -> None:
         """Make :meth:`run` close the port and return (at once, also while it waits to retry)."""
         self._stopping = True
-        if self._transport is not None:
+        # pyserial-asyncio-fast's abort() is not idempotent (a second call, e.g. after the transport
+        # aborted itself on a read error, fails in a background task): abort only an open transport
+        if self._transport is not None and not self._transport.is_closing():
             self._transport.abort()
         if self._pause_task is not None:
             self._pause_task.cancel()
