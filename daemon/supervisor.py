@@ -70,7 +70,6 @@ class StartupError(RuntimeError):
 class CoreState:
     """What the core step last produced (read by the publisher on the event loop)."""
 
-    t_mono: float = math.nan
     out: StepOutput | None = None
     steps: int = 0
     dropped_frames: int = 0
@@ -104,7 +103,6 @@ class Supervisor:
         self.camera_factory = camera_factory
         self.duration_s = duration_s
         self.on_status = on_status
-        self.core_stall_s = core_stall_s
         self._stop = asyncio.Event()
         self.core = CoreState()
         self.health = Health(sky_timeout_s=float(cfg["publisher"]["max_propagation_s"]))
@@ -475,7 +473,6 @@ class Supervisor:
         if c.out is not None:
             c.dead_reckoned_m += math.hypot(out.x_m - c.out.x_m, out.y_m - c.out.y_m)
         c.out, c.steps = out, c.steps + 1
-        c.t_mono = time.monotonic()
         c.step_ms.append(ms)
         if len(c.step_ms) > 1000:
             del c.step_ms[:500]
