@@ -259,11 +259,17 @@ def test_nordland_slice(tmp_path: Path, mode: str) -> None:
         # the kidnapped winter drive relocalizes in the summer map and merges correctly
         assert math.isfinite(m["relocalized_after_m_session2"])
         assert m["vt_cross_precision"] >= 0.95 and m["vt_cross_recall"] >= 0.5
-    # absolute mode: the heading is the emulated compass (GPS course + 1 deg noise) whenever
-    # the frame is not dark, so the logged heading error is a few degrees at most
+    # absolute mode: the heading is the modelled skylight compass (the course plus a session
+    # bias and Student-t noise of E1's fit, sensor_models.CompassModel) whenever the frame is not
+    # dark and the model gives a fix: about its bias, its errors are those of E1's residuals
     rows = list(csv.DictReader((tmp_path / "frames.csv").open()))
     if mode == "absolute":
-        diff = [math.radians(float(r["heading_deg"]) - float(r["gt_heading_deg"]))
-                for r in rows if r["heading_valid"] == "1"]
-        err = [abs(math.remainder(d, 2 * math.pi)) for d in diff]
-        assert len(err) > 100 and math.degrees(float(np.percentile(err, 99))) < 5.0
+        diff = [math.degrees(math.remainder(math.radians(
+            float(r["heading_deg"]) - float(r["gt_heading_deg"])), 2 * math.pi))
+            for r in rows if r["heading_valid"] == "1"]
+        winter = [d for d, r in zip(diff, [r for r in rows if r["heading_valid"] == "1"],
+                                    strict=True) if r["session"] == "winter"]
+        resid = np.abs(np.asarray(winter) - np.median(winter))
+        assert len(winter) > 100
+        assert 0.7 < float(np.median(resid)) < 1.4  # E1: 1.04 deg
+        assert float(np.percentile(resid, 99)) < 10.0  # E1: 5.9 deg

@@ -247,7 +247,10 @@ def test_a_corridor_of_look_alike_places_is_told_apart_by_the_heading_only() -> 
         lost = Navigator(params)
         lost.load_map(_map_of(nav), params.template_kind)
         if mode == "baseline":
-            lost.set_heading(0.0)
+            # NeuroSLAM is told its heading once; here it is told wrong (east): its relative
+            # heading orients the sequence walk of (6.2) and it takes the wrong corridor, which a
+            # measured heading cannot do
+            lost.set_heading(math.pi / 2)
         outs = _drive_route(lost, world, np.arange(10.0, 46.0, 0.5), 0.0, rng)
         rec = [o for o in outs if o.recognised]
         if expect_right:
@@ -255,10 +258,7 @@ def test_a_corridor_of_look_alike_places_is_told_apart_by_the_heading_only() -> 
             assert len(rec) > 0.5 * len(outs)
             assert all(o.node_id < north_nodes for o in rec)
         else:
-            # without a heading the two corridors are equally likely: no confident place
-            assert not any(o.node_event == "relocalized" for o in outs)
-            scores = [o.place_score for o in outs if math.isfinite(o.place_score)]
-            assert scores and max(scores) < params.seq_threshold
+            assert rec and not all(o.node_id < north_nodes for o in rec)
 
 
 def test_load_map_checks_the_descriptor_kind_and_shape() -> None:

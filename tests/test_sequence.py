@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from skynav.core.errors import ParameterError
 from skynav.core.sequence import (
+    ALONG_DEG,
     SequenceMatcher,
     SequenceParams,
     _sequence_scores,
@@ -36,45 +37,115 @@ def test_local_contrast_matches_numpy() -> None:
     np.testing.assert_allclose(local_contrast(row, 10), _ref_contrast(row, 10), atol=1e-5)
 
 
-def _walk(j: int, target: float, prev: np.ndarray, plen: np.ndarray) -> tuple[int, float]:
-    """Reference walk: the node along the chain whose distance back is nearest ``target``."""
-    best, best_d, acc, i = j, abs(target), 0.0, j
-    while prev[i] >= 0:
-        acc += plen[i]
-        i = prev[i]
-        if abs(acc - target) <= best_d:
-            best, best_d = i, abs(acc - target)
-    return best, best_d
+Adjacency = dict[int, list[tuple[int, float, float]]]  # node -> [(neighbour, length, bearing)]
 
 
-def test_sequence_kernel_matches_a_numpy_reference() -> None:
+def _graph(links: list[tuple[int, int, float, float]]) -> Adjacency:
+    """The map's links as an adjacency dict: (a, b, length, bearing a -> b), undirected, a link
+    already known kept as it was. Lengths rounded to float32 as the matcher stores them."""
+    adj: Adjacency = {}
+    for a, b, length, bearing in links:
+        if any(nb == b for nb, _, _ in adj.get(a, [])):
+            continue
+        ln = float(np.float32(length))
+        adj.setdefault(a, []).append((b, ln, bearing))
+        adj.setdefault(b, []).append((a, ln, bearing + math.pi))
+    return adj
+
+
+def _cos_behind(bearing: float, psi: float) -> float:
+    """cos(bearing - (psi + pi)), with the bearing's cosine and sine rounded to float32 as the
+    matcher stores them (so that a comparison at the gate falls the same way)."""
+    c, s = float(np.float32(math.cos(bearing))), float(np.float32(math.sin(bearing)))
+    return c * -math.cos(psi) + s * -math.sin(psi)
+
+
+def _walk(j: int, targets: list[float], headings: list[float], adj: Adjacency,
+          valued: list[np.ndarray | None], gate_deg: float = 60.0) -> list[tuple[int, float]]:
+    """Reference walk of (6.2), as the docstring specifies it: from candidate j, for each sample
+    in turn (distances non-decreasing), repeatedly take the link pointing most nearly behind the
+    rover (the heading + pi of this sample or of the one before, within the gate), or another
+    within ALONG_DEG of it, preferring one to a node the sample's row (``valued[k]``, None: a
+    gap) has a value at, then the shortest, while it brings the walked length no farther from
+    the sample's distance; the next sample goes on from there (angles by acos here, by cosines
+    in the kernel). Returns, per sample, (node reached, |walked - distance|)."""
+    i, acc, out = j, 0.0, []
+    for k, (target, psi) in enumerate(zip(targets, headings, strict=True)):
+        before = headings[max(k - 1, 0)]
+        while True:
+            options = [(math.degrees(math.acos(min(1.0, max(_cos_behind(bearing, psi),
+                                                            _cos_behind(bearing, before))))),
+                        nb, ln) for nb, ln, bearing in adj.get(i, [])]
+            options = [o for o in options if o[0] <= gate_deg]
+            if not options:
+                break
+            # the most nearly behind, or a shorter link within ALONG_DEG of it (first shortest)
+            best_angle = min(o[0] for o in options)
+            same_road = [o for o in options if o[0] <= min(best_angle + ALONG_DEG, gate_deg)]
+            row = valued[k]
+
+            def has_value(o: tuple[float, int, float], row: np.ndarray | None = row) -> bool:
+                return row is not None and not np.isnan(row[o[1]])
+
+            _, nb, ln = min(same_road, key=lambda o: (not has_value(o), o[2]))
+            if ln <= 0 or abs(acc + ln - target) > abs(acc - target):
+                break
+            acc, i = acc + ln, nb
+        out.append((i, abs(acc - target)))
+    return out
+
+
+def _kernel_graph(sm_like: Adjacency, n: int, degree: int = 6):
+    """The kernel's arrays of an adjacency dict (a SequenceMatcher builds the same)."""
+    nbr = np.full((n, degree), -1, np.int32)
+    nlen = np.zeros((n, degree), np.float32)
+    ncos = np.zeros((n, degree), np.float32)
+    nsin = np.zeros((n, degree), np.float32)
+    deg = np.zeros(n, np.int32)
+    for i, lst in sm_like.items():
+        for t, (nb, ln, bearing) in enumerate(lst[:degree]):
+            nbr[i, t], nlen[i, t] = nb, ln
+            ncos[i, t], nsin[i, t] = math.cos(bearing), math.sin(bearing)
+        deg[i] = min(len(lst), degree)
+    return nbr, nlen, ncos, nsin, deg
+
+
+def _random_graph(rng: np.random.Generator, n: int) -> list[tuple[int, int, float, float]]:
+    """A chain going north with random spacings and bends, plus a few cross links (junctions)."""
+    links = [(i - 1, i, float(rng.uniform(0.5, 1.5)), float(rng.normal(0.0, 0.3)))
+             for i in range(1, n)]
+    for _ in range(n // 6):
+        a, b = (int(x) for x in rng.choice(n, 2, replace=False))
+        if abs(a - b) > 2:
+            links.append((a, b, float(rng.uniform(0.5, 1.5)), float(rng.uniform(0, 2 * math.pi))))
+    return links
+
+
+def test_sequence_kernel_matches_a_plain_reference_on_a_graph() -> None:
     rng = np.random.default_rng(4)
     n, m, k_n = 60, 12, 6
     rows = rng.normal(0, 1, (m, n)).astype(np.float32)
     rows[rng.random((m, n)) < 0.1] = np.nan
-    # a chain 0 <- 1 <- ... with random spacings, and its forward links
-    plen = np.r_[0.0, rng.uniform(0.5, 1.5, n - 1)]
-    prev = np.r_[-1, np.arange(n - 1)].astype(np.int64)
-    nxt = np.r_[np.arange(1, n), -1].astype(np.int64)
-    nlen = np.r_[plen[1:], 0.0]
+    adj = _graph(_random_graph(rng, n))
     entries = rng.integers(-2, m, (2, k_n)).astype(np.int64)  # -2 padding, -1 a gap
     ref = np.sort(rng.uniform(0, 6, (2, k_n)), axis=1)
+    # headings: mostly up or down the chain, some across it
+    hdg = rng.choice([0.0, math.pi, 0.5 * math.pi], (2, k_n)) + rng.normal(0, 0.2, (2, k_n))
     cand = rng.choice(n, 20, replace=False).astype(np.int64)
-    rev = rng.random(20) < 0.3
     tol, pen = 0.4, 1.0
     out = np.zeros(20)
     # the kernel's form of a gap: a row without values
     with_gap = np.vstack([rows, np.full((1, n), np.nan, np.float32)])
-    _sequence_scores(with_gap, np.where(entries == -1, m, entries), ref, cand, rev, prev, plen,
-                     nxt, nlen, tol, pen, out)
-    for c, (j, r) in enumerate(zip(cand, rev, strict=True)):
+    _sequence_scores(with_gap, np.where(entries == -1, m, entries), ref, hdg, cand,
+                     *_kernel_graph(adj, n), math.cos(math.radians(60.0)), tol, pen, out)
+    for c, j in enumerate(cand):
         best = math.inf
         for s in range(2):
+            ks = [k for k in range(k_n) if entries[s, k] != -2]
+            walked = _walk(int(j), [ref[s, k] for k in ks], [hdg[s, k] for k in ks], adj,
+                           [rows[entries[s, k]] if entries[s, k] >= 0 else None for k in ks])
             vals = []
-            for k in range(k_n):
-                if entries[s, k] == -2:
-                    continue
-                i, dist = _walk(j, ref[s, k], nxt, nlen) if r else _walk(j, ref[s, k], prev, plen)
+            for k, (i, dist) in zip(ks, walked, strict=True):
                 e = entries[s, k]
                 v = pen if e < 0 or dist > tol or np.isnan(rows[e, i]) else rows[e, i]
                 vals.append(v)
@@ -110,8 +181,9 @@ def _matcher(step: float = 1.0, length: float = 6.0, scales=(1.0,)) -> SequenceM
 
 
 def _chain(sm: SequenceMatcher, n: int, spacing: float) -> None:
+    """Nodes 0, 1, ... n - 1 made in that order driving north."""
     for i in range(1, n):
-        sm.link(i, i - 1, spacing)
+        sm.link(i - 1, i, spacing, 0.0)
 
 
 def _place_row(n: int, place: float, spacing: float, rng: np.random.Generator) -> np.ndarray:
@@ -136,7 +208,7 @@ def test_a_route_driven_again_at_another_speed_with_a_stop_finds_the_place(speed
         if place >= n - 1:
             break
         s = sm.scores(_place_row(n, place, spacing, rng), odo, np.arange(n, dtype=np.int64),
-                      np.zeros(n, np.bool_))
+                      0.0)
         if s is not None:
             found.append((int(np.argmin(s)), int(round(place))))
     assert len(found) > 10
@@ -144,6 +216,8 @@ def test_a_route_driven_again_at_another_speed_with_a_stop_finds_the_place(speed
 
 
 def test_a_route_driven_in_reverse_is_found_by_walking_the_chain_forward() -> None:
+    """The rover drives south down a route mapped driving north: behind it is the way the map
+    was driven, so the walk goes forward along the creation order."""
     rng = np.random.default_rng(2)
     n = 60
     sm = _matcher()
@@ -153,7 +227,7 @@ def test_a_route_driven_in_reverse_is_found_by_walking_the_chain_forward() -> No
         odo += 1.0
         place = 50.0 - odo  # driving back down the stored route
         cand = np.arange(n, dtype=np.int64)
-        s_rev = sm.scores(_place_row(n, place, 1.0, rng), odo, cand, np.ones(n, np.bool_))
+        s_rev = sm.scores(_place_row(n, place, 1.0, rng), odo, cand, math.pi)
         if s_rev is None:
             continue
         hits.append(int(np.argmin(s_rev)) == int(round(place)))
@@ -165,12 +239,11 @@ def test_not_ready_until_the_history_spans_a_sequence() -> None:
     _chain(sm, 10, 1.0)
     row = np.zeros(10, np.float32)
     cand = np.arange(10, dtype=np.int64)
-    rev = np.zeros(10, np.bool_)
-    ready = [sm.scores(row, 0.5 * t, cand, rev) is not None for t in range(14)]
+    ready = [sm.scores(row, 0.5 * t, cand, 0.0) is not None for t in range(14)]
     assert ready.index(True) == 9  # 4.5 m travelled: within half a step of the 5 m needed
     # a stop adds nothing to the history
     sm.reset()
-    assert all(sm.scores(row, 0.0, cand, rev) is None for _ in range(50))
+    assert all(sm.scores(row, 0.0, cand, 0.0) is None for _ in range(50))
 
 
 def test_bad_sequence_parameters_name_the_field() -> None:
@@ -194,12 +267,12 @@ class _DenseHistory:
     def __init__(self, p: SequenceParams) -> None:
         self.p = p
         self.keep = int(math.ceil(p.length_m * max(p.scales) / p.step_m)) + 3
-        self.entries: list[tuple[float, np.ndarray]] = []
+        self.entries: list[tuple[float, np.ndarray, float]] = []
 
-    def scores(self, row, odo, cand, rev, chain) -> np.ndarray | None:
+    def scores(self, row, odo, cand, psi, adj) -> np.ndarray | None:
         p, step = self.p, self.p.step_m
         if not self.entries or odo - self.entries[-1][0] >= step:
-            self.entries = (self.entries + [(odo, row.copy())])[-self.keep:]
+            self.entries = (self.entries + [(odo, row.copy(), psi)])[-self.keep:]
         newest_first = self.entries[::-1]
         best = np.full(len(cand), np.inf)
         planned = False
@@ -208,9 +281,9 @@ class _DenseHistory:
             if odo - newest_first[-1][0] < span - 0.5 * step:
                 continue
             planned = True
-            samples: list[tuple[np.ndarray | None, float]] = [(row, 0.0)]
+            samples: list[tuple[np.ndarray | None, float, float]] = [(row, 0.0, psi)]
             last = 0.0
-            for t, (o, r) in enumerate(newest_first):
+            for t, (o, r, h) in enumerate(newest_first):
                 b = odo - o
                 if b > span + 0.5 * step:
                     break
@@ -219,15 +292,16 @@ class _DenseHistory:
                     continue
                 if b - last > 3.0 * step:  # a tunnel: one penalty per missing step
                     missing = int(math.floor((b - last) / step + 1e-9)) - 1
-                    samples += [(None, (last + g * step) / s) for g in range(1, missing + 1)]
-                samples.append((r, b / s))
+                    before = samples[-1][2]  # a gap's samples: the heading of the one before
+                    samples += [(None, (last + g * step) / s, before)
+                                for g in range(1, missing + 1)]
+                samples.append((r, b / s, h))
                 last = b
-            prev, plen, nxt, nlen = chain
-            for c, (j, backwards) in enumerate(zip(cand, rev, strict=True)):
+            for c, j in enumerate(cand):
                 vals = []
-                for r, target in samples:
-                    i, dist = _walk(j, target, nxt, nlen) if backwards else _walk(
-                        j, target, prev, plen)
+                walked = _walk(int(j), [x[1] for x in samples], [x[2] for x in samples], adj,
+                               [x[0] for x in samples])
+                for (r, _, _), (i, dist) in zip(samples, walked, strict=True):
                     ok = r is not None and dist <= p.tol_m and not np.isnan(r[i])
                     vals.append(float(r[i]) if ok else p.gap_penalty)
                 best[c] = min(best[c], float(np.mean(vals)))
@@ -245,11 +319,10 @@ def test_history_over_a_long_drive_matches_a_dense_reference() -> None:
     p = SequenceParams(length_m=6.0, step_m=1.0, scales=(0.9, 1.0, 1.1), contrast_window=6,
                        gap_penalty=0.7)
     sm = SequenceMatcher(p, capacity=16)  # grows on the way
-    spacing = rng.uniform(0.6, 1.4, n)
-    for i in range(1, n):
-        sm.link(i, i - 1, float(spacing[i]))
-    chain = (sm.prev[:n].copy(), sm.prev_len[:n].copy(), sm.next[:n].copy(),
-             sm.next_len[:n].copy())
+    links = _random_graph(rng, n)
+    for a, b, length, bearing in links:
+        sm.link(a, b, length, bearing)
+    adj = _graph(links)
     ref = _DenseHistory(p)
     odo, decided = 0.0, 0
     raw = np.full(n, np.nan, np.float32)
@@ -261,15 +334,15 @@ def test_history_over_a_long_drive_matches_a_dense_reference() -> None:
         raw[:] = np.nan
         raw[compared] = rng.uniform(0.2, 1.0, compared.size)
         cand = np.sort(rng.choice(n, 25, replace=False)).astype(np.int64)
-        rev = rng.random(25) < 0.3
+        psi = float(rng.choice([0.0, math.pi]) + rng.normal(0, 0.3))  # up or down the route
         norm = _ref_contrast(raw.astype(np.float64), p.contrast_window).astype(np.float32)
-        want = ref.scores(norm, odo, cand, rev, chain)
+        want = ref.scores(norm, odo, cand, psi, adj)
         if t % 2:
             ids[: compared.size] = compared
             sm.set_current(raw, ids, compared.size)
-            got = sm.scores_current(odo, cand, rev)
+            got = sm.scores_current(odo, cand, psi)
         else:
-            got = sm.scores(norm, odo, cand, rev)
+            got = sm.scores(norm, odo, cand, psi)
         assert (got is None) == (want is None), t
         if want is not None:
             np.testing.assert_allclose(got, want, rtol=0, atol=1e-5, err_msg=str(t))
@@ -278,8 +351,9 @@ def test_history_over_a_long_drive_matches_a_dense_reference() -> None:
 
 
 def test_the_candidate_gate_matches_numpy() -> None:
-    """Heading gate forward / reversed and the exclusion of the rover's recent own nodes, against
-    the numpy expressions of the model (docs/model.md, (6.2) candidates)."""
+    """Heading gate forward / reversed, the exclusion of the rover's recent own nodes and of the
+    own nodes its odometry rules out (geometry), against the numpy expressions of the model
+    (docs/model.md, (6.2) candidates)."""
     from skynav.core.sequence import _gate_candidates
 
     rng = np.random.default_rng(8)
@@ -290,8 +364,9 @@ def test_the_candidate_gate_matches_numpy() -> None:
     ids = np.sort(rng.choice(n, 300, replace=False)).astype(np.int64)
     for psi in (0.3, 6.1, math.nan):
         out_c, out_r = np.zeros(n, np.int64), np.zeros(n, np.bool_)
+        pred = np.array([3.0, -2.0, 0.5])
         m = _gate_candidates(ids, pos, psi, math.radians(60), session, node_odo, 2, 90.0, 10.0,
-                             out_c, out_r)
+                             out_c, out_r, pred, 1.0, 0.1, 2.0)
         keep = np.ones(ids.size, bool)
         rev = np.zeros(ids.size, bool)
         if not math.isnan(psi):
@@ -301,6 +376,11 @@ def test_the_candidate_gate_matches_numpy() -> None:
         with np.errstate(invalid="ignore"):
             recent = (session[ids] == 2) & (90.0 - node_odo[ids] < 10.0)
         keep &= ~recent
+        with np.errstate(invalid="ignore"):
+            reach = 2.0 * (1.0 + 0.1 * (90.0 - node_odo[ids]))
+        far = (session[ids] == 2) & (np.linalg.norm(pos[ids, :3] - pred, axis=1) > reach)
+        assert far.sum() > 10 and ((session[ids] == 2) & ~far & ~recent).sum() > 10
+        keep &= ~far
         np.testing.assert_array_equal(out_c[:m], ids[keep])
         np.testing.assert_array_equal(out_r[:m], rev[keep])
         assert 0 < m < ids.size

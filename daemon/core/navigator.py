@@ -192,6 +192,18 @@ def _no_clock() -> float:
     return 0.0
 
 
+@dataclass(frozen=True)
+class _Track:
+    """A lost rover's running relocalization hypothesis (``Navigator._track_confirms``): the
+    position of the place that won (NED m), the rover's dead-reckoned pose then, the odometer
+    then (m) and how many winners in a row have fitted."""
+
+    node_xyz: np.ndarray
+    pose: np.ndarray
+    odo: float
+    count: int
+
+
 class _NodeInfo:
     """Per-node bookkeeping of the navigator (not part of the map file): the session that made
     the node (-1: loaded) and the odometer reading at its creation (m; NaN: loaded)."""
@@ -312,6 +324,7 @@ class Navigator:
         # there: a relocalization moves them rigidly with the rover (see _arrive)
         self._nodes_at_fix = 0
         self._localized = True
+        self._track: _Track | None = None  # relocalization hypothesis while lost
         self._prev_view: _View | None = None  # the last frame with a usable view
         self._prev_heading = math.nan  # last valid absolute heading (absolute mode)
         self._heading = 0.0  # current heading estimate used for odometry
@@ -337,6 +350,7 @@ class Navigator:
 
     def _start_session(self) -> None:
         self._session += 1
+        self._track = None
         self._prev_view = None
         self._prev_heading = math.nan
         self.seq.reset()
@@ -399,10 +413,11 @@ class Navigator:
         n = self.map.n_nodes
         self._nodes = _NodeInfo(max(1024, n))
         self.seq.ensure_capacity(n)
-        self.seq.clear_chain()
-        parent, length = self.map.creation_chain()
-        for i in np.flatnonzero(parent >= 0):
-            self.seq.link(int(i), int(parent[i]), float(length[i]))
+        self.seq.clear_graph()
+        edges = self.map.edges()
+        for a, b, d, bearing in zip(edges.src, edges.dst, edges.delta, edges.bearing,
+                                    strict=True):
+            self.seq.link(int(a), int(b), math.hypot(float(d[0]), float(d[1])), float(bearing))
         self._start_session()
         self._localized = False
 
@@ -450,7 +465,7 @@ class Navigator:
         t3 = clock()
         self._grid_cell_stage(inp, motion, heading)
         t4 = clock()
-        rec, t_row = self._recognition_stage(view, sky, clock)
+        rec, t_row = self._recognition_stage(view, sky, heading, clock)
         t5 = clock()
         event, tmpl_new = self._map_stage(inp, view, sky, heading, rec)
         t6 = clock()
@@ -579,7 +594,7 @@ class Navigator:
         self._odo += abs(dist)
 
     def _recognition_stage(
-        self, view: _View, sky: _Sky, clock: Callable[[], float]
+        self, view: _View, sky: _Sky, heading: float, clock: Callable[[], float]
     ) -> tuple[_Recognition, float]:
         """(6.1)-(6.3): compare the view with the gated nodes, score sequences, decide.
 
@@ -626,16 +641,17 @@ class Navigator:
         self.seq.set_current(raw, work.written, n_row)
         cur_d = float(raw[cur]) if cur >= 0 else math.nan
 
-        # sequence candidates: heading gate (5.3's D_psi: forward or reversed) and not the rover's
-        # own last few metres (they always look alike)
+        # sequence candidates: heading gate (5.3's D_psi: forward or reversed), not the rover's
+        # own last few metres (they always look alike), and none of its own nodes that its
+        # odometry says it cannot be back at (the loop-closure geometry check)
         self._nodes.ensure(n)
         n_cand = _gate_candidates(
             near, pos, psi, math.radians(p.seq_heading_gate_deg), self._nodes.session,
             self._nodes.odo, self._session, self._odo, p.seq_length_m + p.place_radius_m,
-            work.cand, work.reverse,
+            work.cand, work.reverse, pred, p.pos_sigma0_m, p.pos_sigma_per_m, p.pos_gate_sigmas,
         )
         cand, reverse = work.cand[:n_cand], work.reverse[:n_cand]
-        scores = self.seq.scores_current(self._odo, cand, reverse)
+        scores = self.seq.scores_current(self._odo, cand, heading)
         if scores is None or n_cand == 0:
             work.clear(n_row)
             return _Recognition(comparisons=n_cmp, candidates=n_cand, mode=mode,
@@ -663,7 +679,7 @@ class Navigator:
         p = self.params
         gc_c = np.asarray(self.gc.centre_cells(), np.float32)
         hd_c = np.asarray(self.hd.centre_cells(), np.float32)
-        if rec.node >= 0 and rec.score >= p.seq_threshold:
+        if rec.node >= 0 and (rec.score >= p.seq_threshold or self._track_confirms(rec)):
             return self._arrive(rec), False
         if view.descriptor is None:
             return None, False
@@ -677,20 +693,69 @@ class Navigator:
             return None, False
         tag = inp.tag if inp.tag >= 0 else len(self.templates)
         tid = self.templates.add(view.descriptor, sky.psi if sky.ok else self._heading, tag)
+        bearing = self._travel_bearing(heading)
         event = self.map.create(tid, gc_c, hd_c, heading, inp.t_s, self._map_params, rec.score)
         self._nodes.ensure(event.node + 1)
         self._nodes.session[event.node] = self._session
         self._nodes.odo[event.node] = self._odo
         self.seq.ensure_capacity(event.node + 1)
         if cur >= 0:
-            self.seq.link(event.node, cur, travelled)
+            self.seq.link(cur, event.node, travelled, bearing)
         self._odo_at_node = self._odo
         return event, True
+
+    def _travel_bearing(self, heading: float) -> float:
+        """Bearing (rad clockwise from north) of the rover's displacement since its current node,
+        the direction of the link a move from there makes; the heading when it has not moved."""
+        cur = self.map.current
+        if cur < 0:
+            return heading
+        d = self.map.pose() - self.map.pos_view[cur, :3]
+        if math.hypot(float(d[0]), float(d[1])) < 1e-9:
+            return heading
+        return math.atan2(float(d[1]), float(d[0]))
+
+    def _track_confirms(self, rec: _Recognition) -> bool:
+        """While lost: has the most probable place moved with the rover? A place that keeps
+        winning frame after frame (posterior >= ``reloc_track_conf``), each time where the
+        previous winner plus the rover's own dead-reckoned displacement since puts it (within
+        ``place_radius_m`` plus the drift of that travel, ``pos_gate_sigmas`` sigmas), is the
+        geometry of a sequence agreeing with the odometry: ``reloc_track_frames`` such winners
+        in a row relocalize the rover, although none alone cleared ``seq_threshold``. A winner
+        that does not fit starts a new track; a weak frame neither counts nor breaks it."""
+        p = self.params
+        lost = not self._localized or not math.isfinite(self.position_sigma_m())
+        if not lost or p.reloc_track_frames == 0:
+            self._track = None
+            return False
+        if not rec.score >= p.reloc_track_conf:
+            return False
+        node_xyz = self.map.pos_view[rec.node, :3].copy()
+        pose = np.asarray(self.map.pose(), np.float64)
+        t = self._track
+        if t is not None:
+            travelled = self._odo - t.odo
+            reach = p.place_radius_m + p.pos_gate_sigmas * (
+                p.pos_sigma0_m + p.pos_sigma_per_m * travelled)
+            moved_map = node_xyz - t.node_xyz
+            moved_rover = pose - t.pose
+            if float(np.linalg.norm(moved_map - moved_rover)) <= reach and travelled > 0.0:
+                self._track = _Track(node_xyz, pose, self._odo, t.count + 1)
+                if self._track.count >= p.reloc_track_frames:
+                    self._track = None
+                    return True
+                return False
+            if travelled <= 0.0:
+                return False
+        self._track = _Track(node_xyz, pose, self._odo, 1)
+        return False
 
     def _arrive(self, rec: _Recognition) -> MapEvent:
         """The rover is at stored node ``rec.node``: move there, reset or inject the networks."""
         p = self.params
         relocalize = not self._localized or not math.isfinite(self.position_sigma_m())
+        bearing = self._travel_bearing(self._heading)
+        travelled = self._odo - self._odo_at_node
         if relocalize:
             # The rover was lost: its pose, and the nodes it made since the last recognised place,
             # are dead-reckoned in a frame offset from the map's by an unknown translation (the
@@ -703,6 +768,8 @@ class Navigator:
             adrift = adrift[self._nodes.session[adrift] == self._session]
             self.map.translate(adrift, offset)
         event = self.map.arrive(rec.node, self._map_params, rec.score, rec.reversed)
+        if event.edge >= 0:  # a new link of the map: the walk of (6.2) may follow it
+            self.seq.link(event.previous, event.node, travelled, bearing)
         gc_c, hd_c = self.map.cells(rec.node)
         if relocalize:
             # the dead-reckoned packets were at an arbitrary place: put them at the node (and, in

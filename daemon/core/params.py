@@ -106,7 +106,10 @@ class NavParams:
     pos_gate_sigmas: float = 4.0  # candidates within this many sigmas of the pose
     pos_gate_max_m: float = 50.0  # a wider gate than this searches the whole map (lost)
     pos_gate_min_m: float = 8.0  # the gate is never narrower (competitors beyond the place)
-    pos_prior: str = "uniform"  # inside the gate: "uniform" or "gaussian" (the sigma above)
+    pos_prior: str = "gaussian"  # inside the gate: "gaussian" (the sigma above) or "uniform"
+    # --- relocalization by a track (Navigator._track_confirms) ---
+    reloc_track_conf: float = 0.5  # a lost rover's winner counts from this posterior ...
+    reloc_track_frames: int = 3  # ... and this many in a row, moving with it, relocalize (0: off)
 
     def __post_init__(self) -> None:
         for name, spec in FIELD_SPECS.items():
@@ -213,6 +216,8 @@ FIELD_SPECS: dict[str, Spec] = {
     "pos_gate_max_m": _LENGTH,
     "pos_gate_min_m": _LENGTH,
     "pos_prior": Choice(("uniform", "gaussian")),
+    "reloc_track_conf": Real(0.0, 1.0, lo_open=True),
+    "reloc_track_frames": Int(0, 100),
 }
 
 

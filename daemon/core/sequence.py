@@ -16,14 +16,19 @@ both sampled by distance:
 * The normalised rows are kept for frames at least ``step_m`` of travel apart (the query history;
   a stop adds nothing). The samples of a sequence of length L are the current frame and the
   history entries e_k of the last L s metres, at their true distance back
-  delta_k = odo_now - odo(e_k). For candidate node j the reference sample is the node reached by
-  walking delta_k / s metres back from j along the map's own edges (its creation chain; the
-  chain forward for a reversed traversal). The sequence score is the mean over the K samples
+  delta_k = odo_now - odo(e_k), each with the rover's heading psi_k then. For candidate node j
+  the reference sample is the node reached by walking delta_k / s metres back from j along the
+  map's links (a graph: a junction has several), at each node taking the link that points most
+  nearly behind the rover (psi_k + pi or psi_(k-1) + pi: the stretch between two samples was
+  driven with a heading between theirs; within ``walk_gate_deg``): the walk follows the way the
+  rover came, whichever way each stretch of the map was first driven (a reversed traversal
+  walks the map's chain forward; a junction is left by the road the rover came in on). The
+  sequence score is the mean over the K samples
 
       S_j = min_s 1/K sum_k d^_{e_k}[ref_s(j, delta_k)]                                      (6.2)
 
   where s runs over ``scales`` (the odometry scale error tolerated; 1 = trust the odometry). A
-  sample without a value (the node was not compared then, or the chain ends, or the history has
+  sample without a value (the node was not compared then, or the walk ends, or the history has
   a gap of more than three steps: a tunnel) counts as ``gap_penalty``.
 * ``place_posterior`` turns the scores into the decision (6.3): a posterior over "the rover is at
   node j" (prior: uniform over the candidates, or a Gaussian of the position uncertainty around
@@ -120,17 +125,23 @@ def _write_row(
     row_n[p] = ids.shape[0]
 
 
+#: Links within this angle (degrees) of the most nearly behind one are the same road (6.2's walk).
+ALONG_DEG = 20.0
+
+
 @njit(cache=True, nogil=True)
 def _sequence_scores(
     rows: np.ndarray,
     entries: np.ndarray,
     ref_m: np.ndarray,
+    hdg: np.ndarray,
     cand: np.ndarray,
-    reverse: np.ndarray,
-    prev: np.ndarray,
-    prev_len: np.ndarray,
-    nxt: np.ndarray,
-    nxt_len: np.ndarray,
+    nbr: np.ndarray,
+    nbr_len: np.ndarray,
+    nbr_cos: np.ndarray,
+    nbr_sin: np.ndarray,
+    deg: np.ndarray,
+    cos_gate: float,
     tol_m: float,
     gap_penalty: float,
     out: np.ndarray,
@@ -140,47 +151,95 @@ def _sequence_scores(
     rows (R, N): normalised rows of the history (NaN: no value); entries (S, K): the row of sample
     k under scale s (-2: padding, not counted; a gap in the history is a row of NaN, so it counts
     as the penalty like any sample without a value); ref_m (S, K): distance to walk back along the
-    map (m), non-decreasing in k; cand (C,) node ids; reverse (C,) walk the chain forward instead.
-    The reference of a sample is the node reached by a greedy walk along the chain (advance while
-    the next node is at least as near the target distance); it counts when it lies within tol_m
-    of the target and has a value, else the sample counts ``gap_penalty``. (The value is picked
-    with a select, not a branch: a row's NaN pattern is irregular and mispredicted branches were
-    most of this kernel's time.)
+    map (m), non-decreasing in k; hdg (S, K): the rover's heading at sample k (rad clockwise from
+    north); cand (C,) node ids.
+
+    The map is a graph: node i has deg[i] neighbours nbr[i, :deg[i]], at link length nbr_len
+    (m) and in the direction (nbr_cos, nbr_sin) of the bearing from i to the neighbour. The
+    reference of a sample is the node reached by a greedy walk from the candidate, sample after
+    sample: at each node the next one is the neighbour lying most nearly behind the rover (the
+    bearing closest to the heading + pi of this sample or of the one before it, between which
+    the rover drove that stretch; within the gate: cos >= cos_gate), or another link within
+    ``ALONG_DEG`` of that one (the same road): of those, one to a node the sample's row has a
+    value at, and of those the shortest (a shortcut past a node points the same way: the finer
+    step is taken), taken while it brings the walked length at least as near the sample's
+    distance. So the walk follows the way the rover came
+    through a junction, whichever way each stretch of the map was first driven. A sample counts
+    when its reference lies within tol_m of the target and has a value, else it counts
+    ``gap_penalty``. (The value is picked with a select, not a branch: a row's NaN pattern is
+    irregular and mispredicted branches were most of this kernel's time.)
     """
     n_s = entries.shape[0]
-    # the counted samples of every scale, padding removed (the same samples in the same order)
+    cos_along = math.cos(math.radians(ALONG_DEG))
+    sin_along = math.sin(math.radians(ALONG_DEG))
+    # the counted samples of every scale, padding removed (the same samples in the same order),
+    # with the direction behind the rover at each
     n_valid = np.zeros(n_s, np.int64)
     ent = np.empty_like(entries)
     ref = np.empty_like(ref_m)
+    back_c = np.empty_like(ref_m)
+    back_s = np.empty_like(ref_m)
     for s in range(n_s):
         for k in range(entries.shape[1]):
             if entries[s, k] != -2:
-                ent[s, n_valid[s]] = entries[s, k]
-                ref[s, n_valid[s]] = ref_m[s, k]
+                v = n_valid[s]
+                ent[s, v] = entries[s, k]
+                ref[s, v] = ref_m[s, k]
+                back_c[s, v] = -math.cos(hdg[s, k])
+                back_s[s, v] = -math.sin(hdg[s, k])
                 n_valid[s] += 1
     for c in range(cand.shape[0]):
         j = cand[c]
-        link = nxt if reverse[c] else prev
-        link_len = nxt_len if reverse[c] else prev_len
         best = np.inf
         for s in range(n_s):
             counted = n_valid[s]
             if counted == 0:
                 continue
             i = j
-            nx = link[i]  # the next node of the walk and the length of the link to it
-            ln = link_len[i]
             acc = 0.0
             total = 0.0
             for k in range(counted):
                 target = ref[s, k]
-                while nx >= 0:
+                # the stretch between samples k - 1 and k was driven with a heading between theirs
+                wc = back_c[s, k]
+                ws = back_s[s, k]
+                vc = back_c[s, max(k - 1, 0)]
+                vs = back_s[s, max(k - 1, 0)]
+                while True:
+                    # the most nearly behind link within the gate ...
+                    top = -2.0
+                    for t in range(deg[i]):
+                        d = max(nbr_cos[i, t] * wc + nbr_sin[i, t] * ws,
+                                nbr_cos[i, t] * vc + nbr_sin[i, t] * vs)
+                        top = max(top, d)
+                    if top < cos_gate:
+                        break
+                    # ... or a shorter one within ALONG_DEG of it (the same road: a link that
+                    # skipped a node is a shortcut, the finer step lands nearer the sample)
+                    lo = top * cos_along - math.sqrt(max(0.0, 1.0 - top * top)) * sin_along
+                    lo = max(lo, cos_gate)
+                    # (preferring a node the sample's row has a value at: a node made after that
+                    # frame, e.g. the rover's own beside a stored one, has none)
+                    nx = -1
+                    ln = np.inf
+                    valued = False
+                    row = ent[s, k]
+                    for t in range(deg[i]):
+                        d = max(nbr_cos[i, t] * wc + nbr_sin[i, t] * ws,
+                                nbr_cos[i, t] * vc + nbr_sin[i, t] * vs)
+                        if d < lo:
+                            continue
+                        has = not math.isnan(rows[row, nbr[i, t]])
+                        if (has and not valued) or (has == valued and nbr_len[i, t] < ln):
+                            nx = nbr[i, t]
+                            ln = nbr_len[i, t]
+                            valued = has
+                    if nx < 0 or ln <= 0.0:  # (a zero-length link has no direction to trust)
+                        break
                     ahead = acc + ln
                     if abs(ahead - target) <= abs(acc - target):
                         acc = ahead
                         i = nx
-                        nx = link[i]
-                        ln = link_len[i]
                     else:
                         break
                 x = np.float64(rows[ent[s, k], i])
@@ -205,12 +264,21 @@ def _gate_candidates(
     recent_m: float,
     out_cand: np.ndarray,
     out_rev: np.ndarray,
+    pred: np.ndarray,
+    sigma0_m: float,
+    sigma_per_m: float,
+    n_sigmas: float,
 ) -> int:
     """The sequence candidates among ``ids`` (in order) into out_cand / out_rev; returns the count.
 
     Heading gate (psi finite): |wrap(psi - psi_i)| < gate (forward) or pi minus it < gate
     (reversed; forward wins when both hold); psi NaN: no gate. Excluded: the rover's own nodes of
-    this session made less than ``recent_m`` of travel ago (they always look alike)."""
+    this session made less than ``recent_m`` of travel ago (they always look alike), and those
+    its own odometry rules out (the loop-closure geometry check): node i of this session was
+    made odo - node_odo[i] metres of travel ago, in the same dead-reckoned frame as the pose
+    ``pred`` (NED m), so the rover can be back at it only if |pos_i - pred| is within n_sigmas
+    times the drift of that much travel, sigma0_m + sigma_per_m * (odo - node_odo[i]). A drive
+    that never comes back to a place closes no loop, however alike two stretches look."""
     gated = not math.isnan(psi)
     two_pi = 2.0 * math.pi
     inv_two_pi = 1.0 / two_pi
@@ -228,8 +296,16 @@ def _gate_candidates(
             if not (fwd or rev):
                 continue
             rev = rev and not fwd
-        if session[i] == this_session and odo - node_odo[i] < recent_m:
-            continue
+        if session[i] == this_session:
+            travelled = odo - node_odo[i]
+            if travelled < recent_m:
+                continue
+            dx = pos[i, 0] - pred[0]
+            dy = pos[i, 1] - pred[1]
+            dz = pos[i, 2] - pred[2]
+            r = n_sigmas * (sigma0_m + sigma_per_m * travelled)
+            if dx * dx + dy * dy + dz * dz > r * r:
+                continue
         out_cand[m] = i
         out_rev[m] = rev
         m += 1
@@ -304,18 +380,22 @@ def _posterior(
 @njit(cache=True, nogil=True)
 def _plan_kernel(
     odo_hist: np.ndarray,
+    psi_hist: np.ndarray,
     ring: np.ndarray,
     count: int,
     m: int,
     odo_m: float,
+    psi: float,
     scales: np.ndarray,
     length_m: float,
     step: float,
     current: int,
     gap_row: int,
-) -> tuple[np.ndarray, np.ndarray, int]:
-    """The samples of (6.2) for every scale: (entries (S, W), reference distances (S, W), width
-    used; 0: the history does not span a sequence under any scale).
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """The samples of (6.2) for every scale: (entries (S, W), reference distances (S, W), the
+    rover's heading at each sample (S, W), width used; 0: the history does not span a sequence
+    under any scale). ``psi_hist`` holds each entry's heading, ``psi`` the current frame's; a
+    sample of a gap has the heading of the sample before it.
 
     The history is a ring of m entries (``count`` ever kept; entry k at odometer odo_hist[k], held
     in row ring[k]). Under scale s the samples are the current frame (row ``current``, distance 0)
@@ -330,8 +410,9 @@ def _plan_kernel(
         width_max = 2 + n + int(math.ceil((length_m * np.max(scales) + 0.5 * step) / step))
     entries = np.full((n_s, width_max), -2, np.int64)
     refs = np.zeros((n_s, width_max))
+    hdgs = np.zeros((n_s, width_max))
     if n == 0:
-        return entries, refs, 0
+        return entries, refs, hdgs, 0
     idx = np.empty(n, np.int64)
     back = np.empty(n)
     for t in range(n):  # newest first: back is non-decreasing
@@ -346,6 +427,7 @@ def _plan_kernel(
         w = 0
         entries[si, w] = current
         refs[si, w] = 0.0
+        hdgs[si, w] = psi
         w += 1
         last = 0.0
         for t in range(n):
@@ -360,13 +442,15 @@ def _plan_kernel(
                 for g in range(1, missing + 1):
                     entries[si, w] = gap_row
                     refs[si, w] = (last + g * step) / s
+                    hdgs[si, w] = hdgs[si, w - 1]
                     w += 1
             entries[si, w] = ring[idx[t]]
             refs[si, w] = b / s
+            hdgs[si, w] = psi_hist[idx[t]]
             w += 1
             last = b
         width = max(width, w)
-    return entries, refs, width
+    return entries, refs, hdgs, width
 
 
 # --------------------------------------------------------------------------------------------------
@@ -450,7 +534,8 @@ class SequenceParams:
     """length_m: L (metres of travel); step_m: sample spacing (m); scales: odometry scale
     factors tried (dimensionless, > 0); contrast_window: R of (6.1), nodes; gap_penalty: value of
     a missing sample (normalised units); tolerance_m: how far a reference node or history entry
-    may be from its sample's distance (m)."""
+    may be from its sample's distance (m); walk_gate_deg: how far from straight behind the rover
+    a link of the map may point for the walk of (6.2) to follow it (degrees)."""
 
     length_m: float
     step_m: float
@@ -458,6 +543,7 @@ class SequenceParams:
     contrast_window: int = 10
     gap_penalty: float = 1.0
     tolerance_m: float | None = None
+    walk_gate_deg: float = 60.0
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.step_m) and self.step_m > 0.0):
@@ -470,6 +556,8 @@ class SequenceParams:
             raise ParameterError("seq_contrast_window", self.contrast_window, "an integer >= 2")
         if not math.isfinite(self.gap_penalty):
             raise ParameterError("seq_gap_penalty", self.gap_penalty, "a finite number")
+        if not (math.isfinite(self.walk_gate_deg) and 0.0 < self.walk_gate_deg < 90.0):
+            raise ParameterError("walk_gate_deg", self.walk_gate_deg, "degrees in (0, 90)")
 
     @property
     def samples(self) -> int:
@@ -482,24 +570,30 @@ class SequenceParams:
 
 
 class SequenceMatcher:
-    """The query history and the map chain of (6.2), for one navigator.
+    """The query history and the map graph of (6.2), for one navigator.
 
-    ``link(child, parent, length_m)`` records the map's creation chain (called when a node is made
-    from the previous one, and for a loaded map from its edges); ``set_current`` normalises the
-    current frame's distances (6.1) into the current frame's row; ``scores_current`` evaluates
-    candidates (and keeps the row as a history entry when the rover moved at least ``step_m``
-    since the last one). ``scores`` does both for an already-normalised dense row.
+    ``link(a, b, length_m, bearing_rad)`` records a link of the map (called when a node is made
+    from the previous one, when the rover moves to a stored node from another, and for a loaded
+    map from its edges); ``set_current`` normalises the current frame's distances (6.1) into the
+    current frame's row; ``scores_current`` evaluates candidates (and keeps the row as a history
+    entry, with the rover's heading, when the rover moved at least ``step_m`` since the last
+    one). ``scores`` does both for an already-normalised dense row.
 
     Rows are indexed by node id and stored dense (M + 2 rows of float32 per node: O(1) look-ups
     for the walk of (6.2)), but a frame's work is proportional to the nodes it compared, not to
     the map: each row remembers which ids it holds and only those are cleared when it is reused,
     and a history entry is kept by swapping rows, not by copying one. Capacity grows with the map.
+    The graph keeps up to ``MAX_DEGREE`` neighbours per node (a junction of four roads has four);
+    a link beyond that is not kept (``dropped_links`` counts them).
     """
+
+    MAX_DEGREE = 6
 
     def __init__(self, params: SequenceParams, capacity: int = 1024) -> None:
         self.p = params
         self._max_scale = max(params.scales)
         self._scales = np.asarray(params.scales, dtype=np.float64)
+        self._cos_gate = math.cos(math.radians(params.walk_gate_deg))
         # entries needed: the longest query span (L * max scale) plus one spare
         self._m = int(math.ceil(params.length_m * self._max_scale / params.step_m)) + 3
         self._cap = max(16, int(capacity))
@@ -513,21 +607,26 @@ class SequenceMatcher:
         self._ring = np.arange(self._m, dtype=np.int64)  # history entry -> row of _rows
         self._cur = self._m  # the row of the current frame
         self._odo = np.full(self._m, np.nan)
+        self._psi = np.zeros(self._m)  # the rover's heading at each entry (rad)
         self._count = 0  # entries ever pushed (ring position = count % m)
-        self.prev = np.full(self._cap, -1, np.int64)
-        self.prev_len = np.zeros(self._cap)
-        self.next = np.full(self._cap, -1, np.int64)
-        self.next_len = np.zeros(self._cap)
+        d = self.MAX_DEGREE
+        self.nbr = np.full((self._cap, d), -1, np.int32)
+        self.nbr_len = np.zeros((self._cap, d), np.float32)
+        self.nbr_cos = np.zeros((self._cap, d), np.float32)
+        self.nbr_sin = np.zeros((self._cap, d), np.float32)
+        self.deg = np.zeros(self._cap, np.int32)
+        self.dropped_links = 0
 
-    # -- map chain -----------------------------------------------------------------------------
+    # -- map graph -----------------------------------------------------------------------------
     @property
     def capacity(self) -> int:
         return self._cap
 
     @property
     def nbytes(self) -> int:
-        return int(self._rows.nbytes + self._row_ids.nbytes + self.prev.nbytes * 2
-                   + self.prev_len.nbytes * 2)
+        return int(self._rows.nbytes + self._row_ids.nbytes + self.nbr.nbytes
+                   + self.nbr_len.nbytes + self.nbr_cos.nbytes + self.nbr_sin.nbytes
+                   + self.deg.nbytes)
 
     def ensure_capacity(self, n_nodes: int) -> None:
         if n_nodes <= self._cap:
@@ -538,9 +637,10 @@ class SequenceMatcher:
         rows = np.full((self._rows.shape[0], cap), np.nan, np.float32)
         rows[:, : self._cap] = self._rows
         self._rows = rows
-        for name, fill in (("prev", -1), ("prev_len", 0.0), ("next", -1), ("next_len", 0.0)):
+        for name, fill in (("nbr", -1), ("nbr_len", 0.0), ("nbr_cos", 0.0), ("nbr_sin", 0.0),
+                           ("deg", 0)):
             old = getattr(self, name)
-            new = np.full(cap, fill, old.dtype)
+            new = np.full((cap,) + old.shape[1:], fill, old.dtype)
             new[: self._cap] = old
             setattr(self, name, new)
         self._cap = cap
@@ -556,21 +656,37 @@ class SequenceMatcher:
         ids[:, : self._row_ids.shape[1]] = self._row_ids
         self._row_ids = ids
 
-    def link(self, child: int, parent: int, length_m: float) -> None:
-        """Record that ``child`` was made ``length_m`` metres of travel after ``parent``."""
-        self.ensure_capacity(max(child, parent) + 1)
-        if self.prev[child] < 0:
-            self.prev[child] = parent
-            self.prev_len[child] = float(length_m)
-        if self.next[parent] < 0:
-            self.next[parent] = child
-            self.next_len[parent] = float(length_m)
+    def _add_neighbour(self, i: int, j: int, length_m: float, bearing_rad: float) -> None:
+        k = int(self.deg[i])
+        if np.any(self.nbr[i, :k] == j):
+            return
+        if k == self.MAX_DEGREE:
+            self.dropped_links += 1
+            return
+        self.nbr[i, k] = j
+        self.nbr_len[i, k] = length_m
+        self.nbr_cos[i, k] = math.cos(bearing_rad)
+        self.nbr_sin[i, k] = math.sin(bearing_rad)
+        self.deg[i] = k + 1
 
-    def clear_chain(self) -> None:
-        self.prev[:] = -1
-        self.next[:] = -1
-        self.prev_len[:] = 0.0
-        self.next_len[:] = 0.0
+    def link(self, a: int, b: int, length_m: float, bearing_rad: float) -> None:
+        """Record a link of the map between nodes ``a`` and ``b``, ``length_m`` metres of travel
+        long, ``b`` lying at ``bearing_rad`` (rad clockwise from north) from ``a``. Links are
+        undirected (each end gets the other at the opposite bearing); a link already known is
+        kept as it was."""
+        if a == b or not (math.isfinite(length_m) and math.isfinite(bearing_rad)):
+            return
+        self.ensure_capacity(max(a, b) + 1)
+        self._add_neighbour(a, b, float(length_m), float(bearing_rad))
+        self._add_neighbour(b, a, float(length_m), float(bearing_rad) + math.pi)
+
+    def clear_graph(self) -> None:
+        self.nbr[:] = -1
+        self.nbr_len[:] = 0.0
+        self.nbr_cos[:] = 0.0
+        self.nbr_sin[:] = 0.0
+        self.deg[:] = 0
+        self.dropped_links = 0
 
     # -- history -------------------------------------------------------------------------------
     def reset(self) -> None:
@@ -599,66 +715,79 @@ class SequenceMatcher:
         self._ensure_ids(ids.shape[0])
         _write_row(self._rows, self._row_ids, self._row_n, self._cur, ids, r[ids])
 
-    def _keep_current(self, odo_m: float) -> bool:
-        """Make the current frame's row a history entry at odometer ``odo_m`` (m) if the rover
-        moved at least ``step_m`` since the last entry (a swap of rows: the evicted entry's row
-        becomes the next current row). True if kept."""
+    def _keep_current(self, odo_m: float, heading_rad: float) -> bool:
+        """Make the current frame's row a history entry at odometer ``odo_m`` (m), heading
+        ``heading_rad``, if the rover moved at least ``step_m`` since the last entry (a swap of
+        rows: the evicted entry's row becomes the next current row). True if kept."""
         if self._count and odo_m - self._last_odo() < self.p.step_m:
             return False
         k = self._count % self._m
         self._ring[k], self._cur = self._cur, self._ring[k]
         self._odo[k] = odo_m
+        self._psi[k] = heading_rad
         self._count += 1
         return True
 
-    def push(self, row: np.ndarray, odo_m: float) -> bool:
+    def push(self, row: np.ndarray, odo_m: float, heading_rad: float) -> bool:
         """Keep ``row`` (normalised, node-indexed, NaN = not compared) as a history entry at
-        odometer ``odo_m`` (m) if the rover moved at least ``step_m`` since the last entry. True
-        if kept. (It becomes the current frame's row too.)"""
+        odometer ``odo_m`` (m) and heading ``heading_rad`` if the rover moved at least ``step_m``
+        since the last entry. True if kept. (It becomes the current frame's row too.)"""
         self._set_current_dense(row)
-        return self._keep_current(odo_m)
+        return self._keep_current(odo_m, _heading(heading_rad))
 
-    def _sample_plan(self, odo_m: float, current: int) -> tuple[np.ndarray, np.ndarray] | None:
-        """(entries (S, K), reference distances (S, K)) for the current odometer, entries as rows
-        of ``_rows`` (``current``: the current frame's); None when the history does not span the
-        sequence under any scale (``_plan_kernel``)."""
-        entries, refs, width = _plan_kernel(
-            self._odo, self._ring, self._count, self._m, float(odo_m), self._scales,
-            float(self.p.length_m), float(self.p.step_m), int(current), int(self._gap_row),
+    def _sample_plan(self, odo_m: float, heading_rad: float, current: int
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """(entries (S, K), reference distances (S, K), headings (S, K)) for the current
+        odometer, entries as rows of ``_rows`` (``current``: the current frame's); None when the
+        history does not span the sequence under any scale (``_plan_kernel``)."""
+        entries, refs, hdgs, width = _plan_kernel(
+            self._odo, self._psi, self._ring, self._count, self._m, float(odo_m),
+            float(heading_rad), self._scales, float(self.p.length_m), float(self.p.step_m),
+            int(current), int(self._gap_row),
         )
         if width == 0:
             return None
         # contiguous copies: a kernel gets one array layout whatever the width (one signature)
-        return np.ascontiguousarray(entries[:, :width]), np.ascontiguousarray(refs[:, :width])
+        return (np.ascontiguousarray(entries[:, :width]), np.ascontiguousarray(refs[:, :width]),
+                np.ascontiguousarray(hdgs[:, :width]))
 
     def ready(self, odo_m: float) -> bool:
         """True when the history spans a whole sequence (under at least one scale)."""
-        return self._sample_plan(odo_m, self._cur) is not None
+        return self._sample_plan(odo_m, 0.0, self._cur) is not None
 
     def scores_current(
-        self, odo_m: float, candidates: np.ndarray, reverse: np.ndarray
+        self, odo_m: float, candidates: np.ndarray, heading_rad: float
     ) -> np.ndarray | None:
         """S_j (6.2) of ``candidates`` (node ids) for the current frame's row (``set_current``),
         which is sample k = 0 and joins the history if the rover moved ``step_m`` since the last
-        entry. None: the history does not span a sequence yet (no decision possible)."""
+        entry; ``heading_rad`` is the rover's heading now (rad clockwise from north: the walk
+        goes the way the rover came). None: the history does not span a sequence yet (no
+        decision possible)."""
+        psi = _heading(heading_rad)
         current = self._cur
-        self._keep_current(odo_m)
-        plan = self._sample_plan(odo_m, current)
+        self._keep_current(odo_m, psi)
+        plan = self._sample_plan(odo_m, psi, current)
         if plan is None:
             return None
-        entries, ref = plan
+        entries, ref, hdg = plan
         out = np.full(candidates.shape[0], np.inf)
         _sequence_scores(
-            self._rows, entries, ref, np.ascontiguousarray(candidates, np.int64),
-            np.ascontiguousarray(reverse, np.bool_), self.prev, self.prev_len, self.next,
-            self.next_len, float(self.p.tol_m), float(self.p.gap_penalty), out,
+            self._rows, entries, ref, hdg, np.ascontiguousarray(candidates, np.int64), self.nbr,
+            self.nbr_len, self.nbr_cos, self.nbr_sin, self.deg, float(self._cos_gate),
+            float(self.p.tol_m), float(self.p.gap_penalty), out,
         )
         return out
 
     def scores(
-        self, current: np.ndarray, odo_m: float, candidates: np.ndarray, reverse: np.ndarray
+        self, current: np.ndarray, odo_m: float, candidates: np.ndarray, heading_rad: float
     ) -> np.ndarray | None:
         """``scores_current`` for an already-normalised dense row ``current`` (node-indexed, NaN
         = not compared) as the current frame."""
         self._set_current_dense(current)
-        return self.scores_current(odo_m, candidates, reverse)
+        return self.scores_current(odo_m, candidates, heading_rad)
+
+
+def _heading(heading_rad: float) -> float:
+    if not math.isfinite(heading_rad):
+        raise ParameterError("heading_rad", heading_rad, "a finite heading (rad)")
+    return float(heading_rad)

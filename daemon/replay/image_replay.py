@@ -50,9 +50,11 @@ from ..core.params import NavParams
 from ..map_store import MapStore, MapStoreError
 from ..map_sync import DESCRIPTOR_META_KEY, MapSync
 from . import metrics as M
+from .cases import CASES, build_case
 from .dataset_errors import DatasetError, SkipCounter
 from .generic_dataset import ReplayFrame, is_generic_dataset, iter_generic
 from .nordland import iter_nordland
+from .sensor_models import CompassModel, OdometerModel, SensorModels, apply_models
 from .seqslam import run_reference
 from .speed_variants import vary_speed
 
@@ -255,6 +257,7 @@ class _Run:
         self.node_frame: list[int] = []
         self.template_count = 0
         self.loops: list[tuple[int, int, int]] = []  # (from node, to node, frame)
+        self.relocalizations: list[tuple[int, int, int]] = []  # (from node, to node, frame)
         self.log = FrameLog.empty()
         self.first_session = ""
 
@@ -275,8 +278,9 @@ class _Run:
         step_s = time.perf_counter() - t0
         if o.node_event == "created":
             self.node_frame.append(k)
-        elif o.node_event in ("closed_loop", "relocalized") and prev_node >= 0 and (
-                prev_node != o.node_id):
+        elif o.node_event == "relocalized":
+            self.relocalizations.append((prev_node, o.node_id, k))
+        elif o.node_event == "closed_loop" and prev_node != o.node_id:
             self.loops.append((prev_node, o.node_id, k))
         self.template_count += int(o.template_new)
         self._log(f, k, o, evaluated, step_s)
@@ -333,7 +337,8 @@ def run_image_replay(dataset: str | Path, out_dir: str | Path, mode: str = "abso
                      params: NavParams | None = None, seed: int = 0, skip_bad: bool = False,
                      limit: int | None = None, progress: bool = True,
                      radius_m: float = DEFAULT_RADIUS_M, vary_speed_seed: int | None = None,
-                     seqslam: bool = True) -> dict[str, Any]:
+                     seqslam: bool = True, case: str = "standard",
+                     sensors: SensorModels | None = None) -> dict[str, Any]:
     """Run the core over ``dataset`` session by session and write the outputs into ``out_dir``;
     return the metrics.
 
@@ -351,15 +356,22 @@ def run_image_replay(dataset: str | Path, out_dir: str | Path, mode: str = "abso
     radius_m : correctness radius of a recognised place (m).
     vary_speed_seed : replace the second session by its 0.6-1.6x speed variant (this seed).
     seqslam : also run the reference SeqSLAM on the same frames (two-session datasets).
+    case : the evaluation case (:mod:`skynav.replay.cases`: standard, unmapped, reversed, ...).
+    sensors : the odometer and compass models (:mod:`skynav.replay.sensor_models`); default
+        rover-like for a Nordland folder (its inputs are emulated from GPS), the recorded
+        sensors of a generic dataset as they are. ``SensorModels.ideal()``: the truth's speed
+        and a 1 deg Gaussian compass.
     """
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
     root, out = Path(dataset), Path(out_dir)
     skip = SkipCounter(skip_bad)
-    kind, stream = iter_dataset(root, seed, skip, limit)
+    kind, stream = iter_dataset(root, seed, skip, limit, heading_sigma_deg=0.0)
     if params is None:
         params = nordland_params(mode) if kind == "nordland" else NavParams(mode=mode)
     params = params.with_changes(mode=mode)
+    if sensors is None and kind == "nordland":
+        sensors = SensorModels()
     # Frames are read up front (a few MB for Nordland) so that sessions and the progress total
     # are known; the core still sees them one at a time.
     sessions = _sessions(list(stream))
@@ -368,6 +380,14 @@ def run_image_replay(dataset: str | Path, out_dir: str | Path, mode: str = "abso
     factors = None
     if vary_speed_seed is not None and len(sessions) > 1:
         sessions[1], factors = vary_speed(sessions[1], vary_speed_seed)
+    try:
+        sessions = build_case(case, sessions, seed=1 if vary_speed_seed is None
+                              else vary_speed_seed + 1)
+    except ValueError as e:
+        raise DatasetError(root, str(e)) from None
+    if sensors is not None:
+        # one draw per session (its own compass bias and odometer noise), seeded by the run's seed
+        sessions = [apply_models(s, sensors, seed * 1000 + i) for i, s in enumerate(sessions)]
     out.mkdir(parents=True, exist_ok=True)
 
     run = _Run(radius_m)
@@ -401,7 +421,8 @@ def run_image_replay(dataset: str | Path, out_dir: str | Path, mode: str = "abso
         "dataset": root.name, "dataset_kind": kind, "mode": mode, "seed": seed,
         "template_kind": params.template_kind, "params": asdict(params),
         "skipped_rows": skip.count, "skipped_examples": skip.examples, "radius_m": radius_m,
-        "limit": limit, "vary_speed_seed": vary_speed_seed,
+        "limit": limit, "vary_speed_seed": vary_speed_seed, "case": case,
+        "sensors": sensors.describe() if sensors is not None else "recorded",
         "speed_factor_range": ([float(factors.min()), float(factors.max())]
                                if factors is not None and factors.size else None),
     })
@@ -493,7 +514,6 @@ def compute_metrics(run: _Run, nav: Navigator, ranges: list[tuple[int, int]]) ->
     """E2/E3 metrics of one run from the per-frame log and the final map (docs/replay.md)."""
     log = run.log.arrays()
     frames = run.frames
-    radius_m = run.radius_m
     ev = log["evaluated"].astype(bool)
     n_ev = int(ev.sum())
     out: dict[str, Any] = {"frames": len(frames), "evaluated_frames": n_ev}
@@ -566,18 +586,43 @@ def compute_metrics(run: _Run, nav: Navigator, ranges: list[tuple[int, int]]) ->
     okt = np.all(np.isfinite(gtf), axis=1) & ev & log["localized"].astype(bool)
     out["traj_ate_rms_m"], out["traj_ate_median_m"] = M.ate(est[okt], gtf[okt])
 
-    # loop closures: the links made when moving to a stored node; a false one joined the rover
-    # to a node created more than the radius from where the rover really was
-    if run.loops:
-        d = np.array([_distance(frames[k], frames[run.node_frame[b]])
-                      for _, b, k in run.loops if run.node_ok(b)])
-        out["false_loops"] = int(np.sum(d > radius_m))
-        out["false_loop_fraction"] = float(np.mean(d > radius_m)) if d.size else math.nan
-    else:
-        out["false_loops"], out["false_loop_fraction"] = 0, math.nan
-    out["loop_closures"] = len(run.loops)
+    out.update(loop_keys(run, ranges))
     out["merged_fraction"] = (float(np.mean(log["node_from_first_session"][ev].astype(bool)))
                               if n_ev else math.nan)
+    return out
+
+
+def loop_keys(run: _Run, ranges: list[tuple[int, int]]) -> dict[str, Any]:
+    """The map's honesty: loop closures (the rover, tracked, moved to a stored node it was not
+    linked to) and relocalizations (a lost rover tied to the map), each false when the node was
+    created more than the radius from where the rover really was. Counted in every session,
+    the map drive included (a drive that never revisits a place must close nothing)."""
+    frames, radius_m = run.frames, run.radius_m
+
+    def errors(links: list[tuple[int, int, int]]) -> np.ndarray:
+        return np.array([_distance(frames[k], frames[run.node_frame[b]])
+                         for _, b, k in links if run.node_ok(b)], dtype=np.float64)
+
+    def session_of(k: int) -> int:
+        return next(i for i, (a, b) in enumerate(ranges) if a <= k < b)
+
+    out: dict[str, Any] = {}
+    d_loop, d_reloc = errors(run.loops), errors(run.relocalizations)
+    out["loop_closures"] = int(d_loop.size)
+    out["false_loops"] = int(np.sum(d_loop > radius_m))
+    out["false_loop_fraction"] = float(np.mean(d_loop > radius_m)) if d_loop.size else math.nan
+    out["false_loop_errors_km"] = sorted(round(float(x) / 1000.0, 1)
+                                         for x in d_loop[d_loop > radius_m])
+    out["relocalizations"] = int(d_reloc.size)
+    out["false_relocalizations"] = int(np.sum(d_reloc > radius_m))
+    out["false_relocalization_errors_km"] = sorted(round(float(x) / 1000.0, 1)
+                                                   for x in d_reloc[d_reloc > radius_m])
+    km = sum(_km(frames[a:b]) for a, b in ranges)
+    wrong = out["false_loops"] + out["false_relocalizations"]
+    out["false_loops_per_1000km"] = 1000.0 * wrong / km if km > 0 else math.nan
+    for i in range(len(ranges)):
+        mine = [x for x in run.loops if session_of(x[2]) == i]
+        out[f"false_loops_session{i + 1}"] = int(np.sum(errors(mine) > radius_m))
     return out
 
 
@@ -691,10 +736,19 @@ def build_params(dataset: Path, mode: str, profile: str | None, template_kind: s
     return p.with_changes(**changes) if changes else p
 
 
+def sensors_from_names(odometer: str, compass: str) -> SensorModels:
+    """The sensor models named on the command line: odometer "rover" | "ideal", compass "e1" |
+    "gaussian"."""
+    odo = {"rover": OdometerModel(), "ideal": OdometerModel.ideal()}[odometer]
+    cmp = {"e1": CompassModel(), "gaussian": CompassModel.gaussian(1.0)}[compass]
+    return SensorModels(odo, cmp)
+
+
 SUMMARY_KEYS = ("frames", "evaluated_frames", "vt_cross_r1", "vt_cross_recall_at_p100",
                 "vt_cross_recall_at_p99", "vt_cross_recall_at_p95", "vt_cross_precision",
                 "vt_cross_recall", "nodes_per_km", "vt_match_ms_median", "vt_match_ms_p99",
-                "ate_rms_m", "false_loops", "skipped_rows")
+                "ate_rms_m", "loop_closures", "false_loops", "relocalizations",
+                "false_relocalizations", "false_loops_per_1000km", "skipped_rows")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -709,6 +763,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--limit", type=int, default=None)
     ap.add_argument("--vary-speed", type=int, default=None, metavar="SEED",
                     help="replace the second session by its 0.6-1.6x speed variant")
+    ap.add_argument("--case", choices=CASES, default="standard",
+                    help="the evaluation case (standard; unmapped: the query drive through "
+                    "places the map never saw; reversed: the query drive backwards; sessions3)")
+    ap.add_argument("--odometer", choices=("rover", "ideal"), default="rover",
+                    help="rover: +4 %% scale error and 5 %% noise per frame (default); ideal: the "
+                    "true speed (Nordland; a generic dataset's recorded speed is used as is)")
+    ap.add_argument("--compass", choices=("e1", "gaussian"), default="e1",
+                    help="e1: the skylight compass's measured errors (bias, heavy tail, "
+                    "dropouts; default); gaussian: the course plus N(0, 1 deg)")
     ap.add_argument("--no-seqslam", action="store_true", help="skip the SeqSLAM reference")
     ap.add_argument("--skip-bad", action="store_true")
     ap.add_argument("--radius", type=float, default=DEFAULT_RADIUS_M)
@@ -718,8 +781,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     a = ap.parse_args(argv)
     try:
         params = build_params(a.dataset, a.mode, a.profile, a.template_kind, a.set)
+        sensors = sensors_from_names(a.odometer, a.compass) if is_nordland_dataset(
+            a.dataset) else None
         m = run_image_replay(a.dataset, a.out, a.mode, params, a.seed, a.skip_bad, a.limit,
-                             not a.quiet, a.radius, a.vary_speed, not a.no_seqslam)
+                             not a.quiet, a.radius, a.vary_speed, not a.no_seqslam, a.case,
+                             sensors)
     except DatasetError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
