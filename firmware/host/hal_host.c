@@ -7,7 +7,8 @@
  *            unit 1's, ...; "E" in place of a count is a bus fault of that unit
  *
  * The test harness answers from the HIL's sky model (tests/test_firmware.py, hil/firmware_sensor.py).
- * End of file on the reply stream stops the program (hal_host_stopped). */
+ * End of file on the reply stream stops the program (hal_host_stopped); the sample it interrupts
+ * counts as a bus fault of every unit in the final report. */
 #define _POSIX_C_SOURCE 200809L
 #include "hal_host.h"
 
