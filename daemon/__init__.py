@@ -3,4 +3,4 @@
 Kept import-light on purpose: drivers and the core import their own modules only.
 """
 
-__version__ = "0.1.0"
+__version__ = "0.3.0"

@@ -23,8 +23,9 @@ def make_camera(cfg: Config, simulator: Any = None):
     if src == "none":
         return None
     if src == "depthai":
-        from skynav.drivers.camera.oak import DepthAICamera
+        from skynav.drivers.camera.oak import DepthAICamera, require_depthai
 
+        require_depthai()  # an optional extra: without it, no camera (CameraError, one line)
         return DepthAICamera(cam.width, cam.height, cam.fps)
     if src == "opencv":
         from skynav.drivers.camera import OpenCVCamera
@@ -44,10 +45,14 @@ def check(cfg: Config, simulated: bool) -> None:
         if not simulated:
             raise ConfigError("camera.source = 'simulated' needs `skynav run --simulate`")
         return
+    from skynav.drivers.camera import CameraError
+
     try:
         make_camera(cfg)
     except ValueError as exc:
         raise ConfigError(f"[camera] gives an unusable setting: {exc}") from None
+    except CameraError as exc:  # a library missing is not a configuration error: the daemon
+        log.warning("camera: %s; the daemon will run without a camera", exc)  # runs degraded
 
 
 @register("camera", order=51, check=check)

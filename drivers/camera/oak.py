@@ -32,6 +32,7 @@ queues and the frame conversion without a device; the end of the videos ends the
 from __future__ import annotations
 
 import datetime as _dt
+import importlib.util
 import math
 import os
 import sys
@@ -43,12 +44,34 @@ from typing import Any
 import numpy as np
 from skynav.drivers.camera.base import LOG, CameraError, CameraLost, CameraSource, RawFrame, to_grey
 
-__all__ = ["TELEMETRY_ENV", "DepthAICamera", "import_depthai"]
+__all__ = ["MISSING_DEPTHAI", "TELEMETRY_ENV", "DepthAICamera", "import_depthai", "require_depthai"]
 
 TELEMETRY_ENV = "DEPTHAI_TELEMETRY"
 """depthai-core's telemetry switch; ``0`` turns it off."""
 
 _QUEUE_SIZE = 4
+
+
+MISSING_DEPTHAI = (
+    "camera.source = 'depthai' needs the depthai package, which is not installed "
+    "(it is an extra: pip install 'skynav[oakd]')"
+)
+"""The one line the daemon logs when the OAK-D's library is missing."""
+
+
+def require_depthai() -> None:
+    """:class:`CameraError` (:data:`MISSING_DEPTHAI`) if depthai cannot be found; imports nothing.
+
+    Looks the package up without importing it (the import is what reads the telemetry switch, and
+    it loads a large shared library), so the daemon can decide at build time to run without a
+    camera instead of retrying an open that can never succeed.
+    """
+    try:
+        found = importlib.util.find_spec("depthai") is not None
+    except (ImportError, ValueError):  # ValueError: sys.modules["depthai"] is None (blocked)
+        found = False
+    if not found:
+        raise CameraError(MISSING_DEPTHAI)
 
 
 def import_depthai() -> Any:
@@ -61,9 +84,7 @@ def import_depthai() -> Any:
     try:
         import depthai
     except ImportError as exc:
-        raise CameraError(
-            "the OAK-D driver needs depthai: pip install 'skynav[camera]'"
-        ) from exc
+        raise CameraError(MISSING_DEPTHAI) from exc
     return depthai
 
 
