@@ -51,8 +51,11 @@ def check(cfg: Config, simulated: bool) -> None:
         make_camera(cfg)
     except ValueError as exc:
         raise ConfigError(f"[camera] gives an unusable setting: {exc}") from None
-    except CameraError as exc:  # a library missing is not a configuration error: the daemon
-        log.warning("camera: %s; the daemon will run without a camera", exc)  # runs degraded
+    except CameraError as exc:
+        # A library missing is not a configuration error: the daemon runs without a camera.
+        # (`run --simulate` replaces the configured camera by the simulator's: nothing to say.)
+        if not simulated:
+            log.warning("camera: %s; the daemon will run without a camera", exc)
 
 
 @register("camera", order=51, check=check)
