@@ -144,7 +144,7 @@ class MosaicSkylightSampler:
     pattern: Sequence[Sequence[int]] = IMX250MZR_PATTERN
     saturation_counts: float = 4095.0
     skipped_saturated: int = 0
-    _masks: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list, repr=False)
+    _masks: list[tuple[np.ndarray, ...]] = field(default_factory=list, repr=False)
     _rotations: list[tuple[float, int]] = field(default_factory=list, repr=False)
     _shape: tuple[int, int] | None = field(default=None, repr=False)
 

@@ -55,8 +55,9 @@ from .dataset_errors import DatasetError
 from .skylight_sessions import CSV_CHANNELS, SATURATION_COUNTS
 
 SAMPLE_RATE_HZ = 10.0
-SITE = {"name": "Sardinia (Italy)", "latitude_deg": 39.258648, "longitude_deg": 8.440184}
+SITE_LAT_DEG, SITE_LON_DEG = 39.258648, 8.440184
 """The recording site (the authors' templates/image_processing.py coordinates)."""
+SITE = {"name": "Sardinia (Italy)", "latitude_deg": SITE_LAT_DEG, "longitude_deg": SITE_LON_DEG}
 AUTHORS_BAD_UNITS = (4, 5, 7)
 """Units the authors excluded (analysis.py uses units 0, 1, 2, 3 and 6 only)."""
 FIRST_RECORDING_DELAY_S = 60.0
@@ -198,7 +199,7 @@ def write_recording_csv(rec: RawRecording, start: dt.datetime, path: Path) -> di
 
 
 def _sun(t: dt.datetime) -> tuple[float, float]:
-    az, alt = sun_position(t.timestamp(), SITE["latitude_deg"], SITE["longitude_deg"])
+    az, alt = sun_position(t.timestamp(), SITE_LAT_DEG, SITE_LON_DEG)
     return round(math.degrees(az), 3), round(math.degrees(alt), 3)
 
 
