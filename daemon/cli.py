@@ -2,7 +2,8 @@
 
     skynav run [--config FILE] [--simulate [--duration S] [--out DIR]]   the daemon
     skynav replay DATASET --out DIR [--mode absolute|baseline] [--config FILE] [--seed N]
-        [--template KIND] [--vary-speed SEED] [--no-seqslam]
+        [--template KIND] [--vary-speed SEED] [--no-seqslam] [--case CASE]
+        [--odometer rover|ideal] [--compass e1|gaussian]
     skynav eval DIR [DIR ...] [--out DIR]
     skynav config check FILE | skynav config show [--config FILE]
 
@@ -269,6 +270,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--config", dest="file_opt", help=argparse.SUPPRESS)
     c.set_defaults(func=cmd_config)
 
+    from .replay.cases import add_case_arguments  # argparse only: imports no numba
+
     rp = sub.add_parser("replay", help="replay a recorded dataset through the core")
     rp.add_argument("dataset")
     rp.add_argument("--out", required=True)
@@ -282,6 +285,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--vary-speed", type=int, default=None, metavar="SEED",
                     help="replace the second session by its 0.6-1.6x speed variant")
     rp.add_argument("--no-seqslam", action="store_true", help="skip the SeqSLAM reference")
+    add_case_arguments(rp)
     rp.set_defaults(func=cmd_replay)
 
     w = sub.add_parser("warmup", help="compile the navigation core into the cache (install step)")

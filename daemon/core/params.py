@@ -108,7 +108,7 @@ class NavParams:
     pos_gate_min_m: float = 8.0  # the gate is never narrower (competitors beyond the place)
     pos_prior: str = "gaussian"  # inside the gate: "gaussian" (the sigma above) or "uniform"
     # --- relocalization by a track (Navigator._track_confirms) ---
-    reloc_track_conf: float = 0.5  # a lost rover's winner counts from this posterior ...
+    reloc_track_conf: float = 0.3  # a lost rover's winner counts from this posterior ...
     reloc_track_frames: int = 3  # ... and this many in a row, moving with it, relocalize (0: off)
 
     def __post_init__(self) -> None:

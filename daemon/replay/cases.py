@@ -25,6 +25,7 @@ Pure functions on lists of :class:`~skynav.replay.generic_dataset.ReplayFrame`.
 
 from __future__ import annotations
 
+import argparse
 import math
 from dataclasses import replace
 
@@ -123,3 +124,18 @@ def build_case(case: str, sessions: list[list[ReplayFrame]], seed: int = 1
     again, _ = vary_speed(query, seed)
     again = [replace(f, session=f"{f.session}-again") for f in again]
     return [map_drive, query, _restart_clock(again, query[-1].t_s + 86400.0)]
+
+
+def add_case_arguments(ap: argparse.ArgumentParser) -> None:
+    """The case and sensor-model options of a replay (``--case``, ``--odometer``, ``--compass``),
+    shared by ``skynav replay`` and ``python -m skynav.replay.image_replay``."""
+    ap.add_argument("--case", choices=CASES, default="standard",
+                    help="the evaluation case: standard; unmapped / unmapped-b (the query drive "
+                    "through places the map never saw); reversed (the query drive backwards); "
+                    "sessions3 (three sessions, one map)")
+    ap.add_argument("--odometer", choices=("rover", "ideal"), default="rover",
+                    help="Nordland: rover (+4 %% scale error, 5 %% noise per frame; default) or "
+                    "ideal (the true speed); a generic dataset's recorded speed is used as is")
+    ap.add_argument("--compass", choices=("e1", "gaussian"), default="e1",
+                    help="Nordland: e1 (the skylight compass's measured errors: bias, heavy tail, "
+                    "dropouts; default) or gaussian (the course plus N(0, 1 deg))")

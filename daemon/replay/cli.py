@@ -49,10 +49,16 @@ def replay(args: argparse.Namespace) -> int:
                     params = params.with_changes(template_kind=args.template)
             else:  # the dataset's profile (e.g. Nordland's camera and spacing)
                 params = build_params(path, args.mode, None, args.template, [])
+            from .image_replay import is_nordland_dataset, sensors_from_names
+
+            sensors = (sensors_from_names(getattr(args, "odometer", "rover"),
+                                          getattr(args, "compass", "e1"))
+                       if is_nordland_dataset(path) else None)
             metrics = run_image_replay(path, args.out, mode=args.mode, params=params,
                                        seed=args.seed, skip_bad=args.skip_bad, limit=args.limit,
                                        vary_speed_seed=getattr(args, "vary_speed", None),
-                                       seqslam=not getattr(args, "no_seqslam", False))
+                                       seqslam=not getattr(args, "no_seqslam", False),
+                                       case=getattr(args, "case", "standard"), sensors=sensors)
     except DatasetError as exc:
         log.error("%s", exc)
         return 2
@@ -61,7 +67,9 @@ def replay(args: argparse.Namespace) -> int:
     keys = [k for k in ("heading_median_deg", "heading_p95_deg", "valid_fraction",
                         "false_valid_fraction", "vt_cross_r1", "vt_cross_recall_at_p99",
                         "vt_cross_precision", "vt_cross_recall", "nodes_per_km",
-                        "vt_match_ms_median", "ate_rms_m", "false_loops", "frames")
+                        "vt_match_ms_median", "ate_rms_m", "loop_closures", "false_loops",
+                        "relocalizations", "false_relocalizations", "false_loops_per_1000km",
+                        "frames")
             if k in metrics]
     for k in keys:
         print(f"{k}: {metrics[k]}")

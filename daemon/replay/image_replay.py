@@ -50,7 +50,7 @@ from ..core.params import NavParams
 from ..map_store import MapStore, MapStoreError
 from ..map_sync import DESCRIPTOR_META_KEY, MapSync
 from . import metrics as M
-from .cases import CASES, build_case
+from .cases import add_case_arguments, build_case
 from .dataset_errors import DatasetError, SkipCounter
 from .generic_dataset import ReplayFrame, is_generic_dataset, iter_generic
 from .nordland import iter_nordland
@@ -763,15 +763,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--limit", type=int, default=None)
     ap.add_argument("--vary-speed", type=int, default=None, metavar="SEED",
                     help="replace the second session by its 0.6-1.6x speed variant")
-    ap.add_argument("--case", choices=CASES, default="standard",
-                    help="the evaluation case (standard; unmapped: the query drive through "
-                    "places the map never saw; reversed: the query drive backwards; sessions3)")
-    ap.add_argument("--odometer", choices=("rover", "ideal"), default="rover",
-                    help="rover: +4 %% scale error and 5 %% noise per frame (default); ideal: the "
-                    "true speed (Nordland; a generic dataset's recorded speed is used as is)")
-    ap.add_argument("--compass", choices=("e1", "gaussian"), default="e1",
-                    help="e1: the skylight compass's measured errors (bias, heavy tail, "
-                    "dropouts; default); gaussian: the course plus N(0, 1 deg)")
+    add_case_arguments(ap)
     ap.add_argument("--no-seqslam", action="store_true", help="skip the SeqSLAM reference")
     ap.add_argument("--skip-bad", action="store_true")
     ap.add_argument("--radius", type=float, default=DEFAULT_RADIUS_M)

@@ -28,8 +28,8 @@ The parameters are fitted by :func:`fit_compass_model` from E1's ``samples.csv``
 valid samples, the error against the session reference): the bias of a session is its median
 error, the scale and nu match the 50 / 95 / 99 % quantiles of the residuals' magnitude. The
 defaults below are that fit on ``skylight/dev`` (reproduce:
-``python -m skynav.replay.sensor_models fit out/e1/samples.csv`` after E1;
-``tests/test_sensor_models.py`` checks the fit against the data where it is present).
+``python -m skynav.replay.sensor_models fit out/e1/samples.csv`` after E1; the fit itself is tested
+on samples drawn from a known model, ``tests/test_sensor_models.py``).
 ``CompassModel.gaussian(1.0)`` is the ideal option (the GPS course plus N(0, 1 deg)).
 
 Pure functions of their seeds; numpy only.
