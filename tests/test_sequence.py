@@ -60,38 +60,66 @@ def _cos_behind(bearing: float, psi: float) -> float:
     return c * -math.cos(psi) + s * -math.sin(psi)
 
 
+def _step(i: int, psi: float, before: float, row: np.ndarray | None, adj: Adjacency,
+          gate_deg: float = 60.0) -> tuple[int, float] | None:
+    """The link the walk of (6.2) takes from node i, as the docstring specifies it: the one
+    pointing most nearly behind the rover (the heading + pi of the sample sought or of the one
+    before, within the gate), or another within ALONG_DEG of it, preferring one to a node the
+    sample's row (None: a gap) has a value at, then the shortest (angles by acos here, by
+    cosines in the kernel). None: no link points behind."""
+    options = [(math.degrees(math.acos(min(1.0, max(_cos_behind(bearing, psi),
+                                                    _cos_behind(bearing, before))))), nb, ln)
+               for nb, ln, bearing in adj.get(i, [])]
+    options = [o for o in options if o[0] <= gate_deg]
+    if not options:
+        return None
+    best_angle = min(o[0] for o in options)
+    same_road = [o for o in options if o[0] <= min(best_angle + ALONG_DEG, gate_deg)]
+
+    def has_value(o: tuple[float, int, float]) -> bool:
+        return row is not None and not np.isnan(row[o[1]])
+
+    _, nb, ln = min(same_road, key=lambda o: (not has_value(o), o[2]))
+    return nb, ln
+
+
 def _walk(j: int, targets: list[float], headings: list[float], adj: Adjacency,
-          valued: list[np.ndarray | None], gate_deg: float = 60.0) -> list[tuple[int, float]]:
-    """Reference walk of (6.2), as the docstring specifies it: from candidate j, for each sample
-    in turn (distances non-decreasing), repeatedly take the link pointing most nearly behind the
-    rover (the heading + pi of this sample or of the one before, within the gate), or another
-    within ALONG_DEG of it, preferring one to a node the sample's row (``valued[k]``, None: a
-    gap) has a value at, then the shortest, while it brings the walked length no farther from
-    the sample's distance; the next sample goes on from there (angles by acos here, by cosines
-    in the kernel). Returns, per sample, (node reached, |walked - distance|)."""
-    i, acc, out = j, 0.0, []
-    for k, (target, psi) in enumerate(zip(targets, headings, strict=True)):
-        before = headings[max(k - 1, 0)]
+          valued: list[np.ndarray | None], far: float) -> tuple[list[int], list[float]]:
+    """The path of the walk of (6.2) from candidate j: sample after sample of the walk scale
+    (``targets``, ``headings``, ``valued``: their distances, headings and rows), take the link
+    of ``_step`` while it brings the walked length no farther from the sample's distance; the
+    next sample goes on from there; after the last, go on with its headings until the walked
+    length reaches ``far``. Returns the path's nodes and their walked lengths."""
+    i, acc = j, 0.0
+    nodes, dist = [j], [0.0]
+    for k, target in enumerate(targets):
         while True:
-            options = [(math.degrees(math.acos(min(1.0, max(_cos_behind(bearing, psi),
-                                                            _cos_behind(bearing, before))))),
-                        nb, ln) for nb, ln, bearing in adj.get(i, [])]
-            options = [o for o in options if o[0] <= gate_deg]
-            if not options:
+            step = _step(i, headings[k], headings[max(k - 1, 0)], valued[k], adj)
+            if step is None or step[1] <= 0 or abs(acc + step[1] - target) > abs(acc - target):
                 break
-            # the most nearly behind, or a shorter link within ALONG_DEG of it (first shortest)
-            best_angle = min(o[0] for o in options)
-            same_road = [o for o in options if o[0] <= min(best_angle + ALONG_DEG, gate_deg)]
-            row = valued[k]
+            acc, i = acc + step[1], step[0]
+            nodes.append(i)
+            dist.append(acc)
+    k = len(targets) - 1
+    while acc < far:
+        step = _step(i, headings[k], headings[max(k - 1, 0)], valued[k], adj)
+        if step is None or step[1] <= 0:
+            break
+        acc, i = acc + step[1], step[0]
+        nodes.append(i)
+        dist.append(acc)
+    return nodes, dist
 
-            def has_value(o: tuple[float, int, float], row: np.ndarray | None = row) -> bool:
-                return row is not None and not np.isnan(row[o[1]])
 
-            _, nb, ln = min(same_road, key=lambda o: (not has_value(o), o[2]))
-            if ln <= 0 or abs(acc + ln - target) > abs(acc - target):
-                break
-            acc, i = acc + ln, nb
-        out.append((i, abs(acc - target)))
+def _nearest(nodes: list[int], dist: list[float], targets: list[float]
+             ) -> list[tuple[int, float]]:
+    """Each target's node of the path: the nearest by walked length (ties: the farther one),
+    searched forward from the previous target's (targets non-decreasing)."""
+    out, q = [], 0
+    for t in targets:
+        while q + 1 < len(nodes) and abs(dist[q + 1] - t) <= abs(dist[q] - t):
+            q += 1
+        out.append((nodes[q], abs(dist[q] - t)))
     return out
 
 
@@ -136,18 +164,23 @@ def test_sequence_kernel_matches_a_plain_reference_on_a_graph() -> None:
     out = np.zeros(20)
     # the kernel's form of a gap: a row without values
     with_gap = np.vstack([rows, np.full((1, n), np.nan, np.float32)])
-    _sequence_scores(with_gap, np.where(entries == -1, m, entries), ref, hdg, cand,
+    _sequence_scores(with_gap, np.where(entries == -1, m, entries), ref, hdg, 0, cand,
                      *_kernel_graph(adj, n), math.cos(math.radians(60.0)), tol, pen, out)
+    kept = [[k for k in range(k_n) if entries[s, k] != -2] for s in range(2)]
+    far = max(ref[s, ks[-1]] for s, ks in enumerate(kept) if ks)
     for c, j in enumerate(cand):
         best = math.inf
+        w = 0 if kept[0] else 1  # the walk scale (its own samples orient the walk)
+        nodes, dist = _walk(int(j), [ref[w, k] for k in kept[w]], [hdg[w, k] for k in kept[w]],
+                            adj, [rows[entries[w, k]] if entries[w, k] >= 0 else None
+                                  for k in kept[w]], far)
         for s in range(2):
-            ks = [k for k in range(k_n) if entries[s, k] != -2]
-            walked = _walk(int(j), [ref[s, k] for k in ks], [hdg[s, k] for k in ks], adj,
-                           [rows[entries[s, k]] if entries[s, k] >= 0 else None for k in ks])
+            ks = kept[s]
+            walked = _nearest(nodes, dist, [ref[s, k] for k in ks])
             vals = []
-            for k, (i, dist) in zip(ks, walked, strict=True):
+            for k, (i, dist_k) in zip(ks, walked, strict=True):
                 e = entries[s, k]
-                v = pen if e < 0 or dist > tol or np.isnan(rows[e, i]) else rows[e, i]
+                v = pen if e < 0 or dist_k > tol or np.isnan(rows[e, i]) else rows[e, i]
                 vals.append(v)
             if vals:
                 best = min(best, float(np.mean(vals)))
@@ -274,18 +307,22 @@ class _DenseHistory:
         if not self.entries or odo - self.entries[-1][0] >= step:
             self.entries = (self.entries + [(odo, row.copy(), psi)])[-self.keep:]
         newest_first = self.entries[::-1]
-        best = np.full(len(cand), np.inf)
-        planned = False
+        per_scale: dict[float, list[tuple[np.ndarray | None, float, float]]] = {}
         for s in p.scales:
             span = p.length_m * s
             if odo - newest_first[-1][0] < span - 0.5 * step:
                 continue
-            planned = True
             samples: list[tuple[np.ndarray | None, float, float]] = [(row, 0.0, psi)]
             last = 0.0
             for t, (o, r, h) in enumerate(newest_first):
                 b = odo - o
                 if b > span + 0.5 * step:
+                    if b - last > 3.0 * step:  # a tunnel reaching past the span: up to the span
+                        before = samples[-1][2]
+                        g = 1
+                        while last + g * step <= span + 1e-9:
+                            samples.append((None, (last + g * step) / s, before))
+                            g += 1
                     break
                 if b <= 0.0 and t == 0:
                     last = b
@@ -297,15 +334,28 @@ class _DenseHistory:
                                 for g in range(1, missing + 1)]
                 samples.append((r, b / s, h))
                 last = b
-            for c, j in enumerate(cand):
+            per_scale[s] = samples
+        if not per_scale:
+            return None
+        # the walk is oriented by the samples of the scale nearest 1, or, where the history does
+        # not span that one, of the first scale that it spans
+        walk = min(p.scales, key=lambda s: abs(s - 1.0))
+        if walk not in per_scale:
+            walk = next(s for s in p.scales if s in per_scale)
+        ws = per_scale[walk]
+        far = max(x[-1][1] for x in per_scale.values())
+        best = np.full(len(cand), np.inf)
+        for c, j in enumerate(cand):
+            nodes, dist = _walk(int(j), [x[1] for x in ws], [x[2] for x in ws], adj,
+                                [x[0] for x in ws], far)
+            for samples in per_scale.values():
+                walked = _nearest(nodes, dist, [x[1] for x in samples])
                 vals = []
-                walked = _walk(int(j), [x[1] for x in samples], [x[2] for x in samples], adj,
-                               [x[0] for x in samples])
-                for (r, _, _), (i, dist) in zip(samples, walked, strict=True):
-                    ok = r is not None and dist <= p.tol_m and not np.isnan(r[i])
+                for (r, _, _), (i, d) in zip(samples, walked, strict=True):
+                    ok = r is not None and d <= p.tol_m and not np.isnan(r[i])
                     vals.append(float(r[i]) if ok else p.gap_penalty)
                 best[c] = min(best[c], float(np.mean(vals)))
-        return best if planned else None
+        return best
 
 
 def test_history_over_a_long_drive_matches_a_dense_reference() -> None:
@@ -384,3 +434,21 @@ def test_the_candidate_gate_matches_numpy() -> None:
         np.testing.assert_array_equal(out_c[:m], ids[keep])
         np.testing.assert_array_equal(out_r[:m], rev[keep])
         assert 0 < m < ids.size
+
+
+def test_a_tunnel_longer_than_a_sequence_leaves_penalties_not_a_one_frame_sequence() -> None:
+    """Just after a tunnel longer than L, the history holds only the current frame within L:
+    the missing steps count the gap penalty, so one look-alike frame cannot make a confident
+    sequence on its own."""
+    p = SequenceParams(length_m=5.0, step_m=1.0, gap_penalty=1.0)
+    sm = SequenceMatcher(p)
+    _chain(sm, 40, 1.0)
+    row = np.zeros(40, np.float32)
+    row[30] = -3.0
+    cand = np.arange(40, dtype=np.int64)
+    for odo in range(8):  # history before the tunnel
+        sm.scores(np.zeros(40, np.float32), float(odo), cand, 0.0)
+    s = sm.scores(row, 7.0 + 20.0, cand, 0.0)  # 20 m of tunnel: no entry
+    assert s is not None
+    # six samples (0..5 m): the current frame's -3 and five penalties of 1.0
+    assert s[30] == pytest.approx((-3.0 + 5 * 1.0) / 6)

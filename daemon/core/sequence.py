@@ -127,6 +127,8 @@ def _write_row(
 
 #: Links within this angle (degrees) of the most nearly behind one are the same road (6.2's walk).
 ALONG_DEG = 20.0
+#: The longest walk of (6.2) recorded for one candidate (nodes).
+_PATH_CAP = 4096
 
 
 @njit(cache=True, nogil=True)
@@ -135,6 +137,7 @@ def _sequence_scores(
     entries: np.ndarray,
     ref_m: np.ndarray,
     hdg: np.ndarray,
+    walk_scale: int,
     cand: np.ndarray,
     nbr: np.ndarray,
     nbr_len: np.ndarray,
@@ -152,24 +155,29 @@ def _sequence_scores(
     k under scale s (-2: padding, not counted; a gap in the history is a row of NaN, so it counts
     as the penalty like any sample without a value); ref_m (S, K): distance to walk back along the
     map (m), non-decreasing in k; hdg (S, K): the rover's heading at sample k (rad clockwise from
-    north); cand (C,) node ids.
+    north); walk_scale: the scale whose samples orient the walk (the unit scale); cand (C,) node
+    ids.
 
     The map is a graph: node i has deg[i] neighbours nbr[i, :deg[i]], at link length nbr_len
-    (m) and in the direction (nbr_cos, nbr_sin) of the bearing from i to the neighbour. The
-    reference of a sample is the node reached by a greedy walk from the candidate, sample after
-    sample: at each node the next one is the neighbour lying most nearly behind the rover (the
-    bearing closest to the heading + pi of this sample or of the one before it, between which
-    the rover drove that stretch; within the gate: cos >= cos_gate), or another link within
-    ``ALONG_DEG`` of that one (the same road): of those, one to a node the sample's row has a
-    value at, and of those the shortest (a shortcut past a node points the same way: the finer
-    step is taken), taken while it brings the walked length at least as near the sample's
-    distance. So the walk follows the way the rover came
-    through a junction, whichever way each stretch of the map was first driven. A sample counts
+    (m) and in the direction (nbr_cos, nbr_sin) of the bearing from i to the neighbour. From the
+    candidate, a greedy walk goes sample after sample of ``walk_scale``: at each node it takes
+    the link lying most nearly behind the rover (the bearing closest to the heading + pi of the
+    sample sought or of the one before it, between which the rover drove that stretch; within
+    the gate: cos >= cos_gate), or another within ``ALONG_DEG`` of it (the same road): of those,
+    one to a node the sample's row has a value at, and of those the shortest;
+    it advances while that brings the walked length at least as near the sample's distance, and
+    then on (with the last sample's headings) to the farthest distance of any scale. The
+    reference of a sample, under every scale, is the node of that path nearest its distance
+    (ties: the farther one); under ``walk_scale`` that is the greedy walk's own stop. So the
+    walk follows the way the rover came through a junction, whichever way each stretch of the
+    map was first driven, and is made once per candidate, not once per scale. A sample counts
     when its reference lies within tol_m of the target and has a value, else it counts
     ``gap_penalty``. (The value is picked with a select, not a branch: a row's NaN pattern is
     irregular and mispredicted branches were most of this kernel's time.)
     """
     n_s = entries.shape[0]
+    pn = np.empty(_PATH_CAP, np.int64)
+    pd = np.empty(_PATH_CAP)
     cos_along = math.cos(math.radians(ALONG_DEG))
     sin_along = math.sin(math.radians(ALONG_DEG))
     # the counted samples of every scale, padding removed (the same samples in the same order),
@@ -188,62 +196,95 @@ def _sequence_scores(
                 back_c[s, v] = -math.cos(hdg[s, k])
                 back_s[s, v] = -math.sin(hdg[s, k])
                 n_valid[s] += 1
+    w = walk_scale
+    if n_valid[w] == 0:
+        for s in range(n_s):
+            if n_valid[s] > 0:
+                w = s
+                break
+    cw = n_valid[w]
+    far = 0.0
+    for s in range(n_s):
+        if n_valid[s] > 0:
+            far = max(far, ref[s, n_valid[s] - 1])
     for c in range(cand.shape[0]):
         j = cand[c]
+        if cw == 0:
+            out[c] = np.inf
+            continue
+        # the path: the greedy walk of the walk scale's samples, then on to the farthest distance
+        pn[0] = j
+        pd[0] = 0.0
+        n_p = 1
+        i = j
+        acc = 0.0
+        k = 0
+        while n_p < _PATH_CAP:
+            kk = min(k, cw - 1)
+            km = max(kk - 1, 0)
+            wc, ws = back_c[w, kk], back_s[w, kk]
+            vc, vs = back_c[w, km], back_s[w, km]
+            # the link: the one within the gate most nearly behind the rover (at the sample
+            # sought or at the one before) ... (written out, not called: a call per step with
+            # the arrays as arguments cost every walk several times over)
+            top = -2.0
+            passing = 0
+            nx = -1
+            ln = 0.0
+            for t in range(deg[i]):
+                d = max(nbr_cos[i, t] * wc + nbr_sin[i, t] * ws,
+                        nbr_cos[i, t] * vc + nbr_sin[i, t] * vs)
+                if d >= cos_gate:
+                    passing += 1
+                    nx = nbr[i, t]
+                    ln = nbr_len[i, t]
+                    top = max(top, d)
+            if passing > 1:
+                # ... or, of several, those within ALONG_DEG of it are the same road: the
+                # shortest (a link that skipped a node is a shortcut: the finer step lands
+                # nearer), preferring a node the sample's row has a value at (one made after that
+                # frame, such as the rover's own beside a stored one, has none)
+                lo = max(top * cos_along - math.sqrt(max(0.0, 1.0 - top * top)) * sin_along,
+                         cos_gate)
+                row = ent[w, kk]
+                nx = -1
+                valued = False
+                for t in range(deg[i]):
+                    d = max(nbr_cos[i, t] * wc + nbr_sin[i, t] * ws,
+                            nbr_cos[i, t] * vc + nbr_sin[i, t] * vs)
+                    if d < lo:
+                        continue
+                    has = not math.isnan(rows[row, nbr[i, t]])
+                    if nx < 0 or (has and not valued) or (has == valued and nbr_len[i, t] < ln):
+                        nx = nbr[i, t]
+                        ln = nbr_len[i, t]
+                        valued = has
+            if k < cw:
+                target = ref[w, k]
+                if nx < 0 or ln <= 0.0 or abs(acc + ln - target) > abs(acc - target):
+                    k += 1  # this sample stops here; the next one goes on from this node
+                    continue
+            elif nx < 0 or ln <= 0.0 or acc >= far:
+                break
+            acc += ln
+            i = nx
+            pn[n_p] = i
+            pd[n_p] = acc
+            n_p += 1
+        # every scale's samples at the path's nodes nearest their distances
         best = np.inf
         for s in range(n_s):
             counted = n_valid[s]
             if counted == 0:
                 continue
-            i = j
-            acc = 0.0
+            q = 0
             total = 0.0
-            for k in range(counted):
-                target = ref[s, k]
-                # the stretch between samples k - 1 and k was driven with a heading between theirs
-                wc = back_c[s, k]
-                ws = back_s[s, k]
-                vc = back_c[s, max(k - 1, 0)]
-                vs = back_s[s, max(k - 1, 0)]
-                while True:
-                    # the most nearly behind link within the gate ...
-                    top = -2.0
-                    for t in range(deg[i]):
-                        d = max(nbr_cos[i, t] * wc + nbr_sin[i, t] * ws,
-                                nbr_cos[i, t] * vc + nbr_sin[i, t] * vs)
-                        top = max(top, d)
-                    if top < cos_gate:
-                        break
-                    # ... or a shorter one within ALONG_DEG of it (the same road: a link that
-                    # skipped a node is a shortcut, the finer step lands nearer the sample)
-                    lo = top * cos_along - math.sqrt(max(0.0, 1.0 - top * top)) * sin_along
-                    lo = max(lo, cos_gate)
-                    # (preferring a node the sample's row has a value at: a node made after that
-                    # frame, e.g. the rover's own beside a stored one, has none)
-                    nx = -1
-                    ln = np.inf
-                    valued = False
-                    row = ent[s, k]
-                    for t in range(deg[i]):
-                        d = max(nbr_cos[i, t] * wc + nbr_sin[i, t] * ws,
-                                nbr_cos[i, t] * vc + nbr_sin[i, t] * vs)
-                        if d < lo:
-                            continue
-                        has = not math.isnan(rows[row, nbr[i, t]])
-                        if (has and not valued) or (has == valued and nbr_len[i, t] < ln):
-                            nx = nbr[i, t]
-                            ln = nbr_len[i, t]
-                            valued = has
-                    if nx < 0 or ln <= 0.0:  # (a zero-length link has no direction to trust)
-                        break
-                    ahead = acc + ln
-                    if abs(ahead - target) <= abs(acc - target):
-                        acc = ahead
-                        i = nx
-                    else:
-                        break
-                x = np.float64(rows[ent[s, k], i])
-                ok = abs(acc - target) <= tol_m and not math.isnan(x)
+            for k2 in range(counted):
+                target = ref[s, k2]
+                while q + 1 < n_p and abs(pd[q + 1] - target) <= abs(pd[q] - target):
+                    q += 1
+                x = np.float64(rows[ent[s, k2], pn[q]])
+                ok = abs(pd[q] - target) <= tol_m and not math.isnan(x)
                 total += x if ok else gap_penalty
             mean = total / counted
             if mean < best:
@@ -402,7 +443,8 @@ def _plan_kernel(
     and the entries of the last L s metres themselves (at least ``step`` apart, and a stop adds
     none), at their true distance back divided by s; a stretch of more than three steps without an
     entry (a tunnel: no view) adds one sample per missing step, pointing at ``gap_row`` (no value:
-    the penalty). A scale whose span the history does not reach has no samples; -2 pads."""
+    the penalty), also where the stretch reaches past the span (then up to the span). A scale whose
+    span the history does not reach has no samples; -2 pads."""
     n = min(count, m)
     n_s = scales.shape[0]
     width_max = 1
@@ -433,6 +475,17 @@ def _plan_kernel(
         for t in range(n):
             b = back[t]
             if b > span + 0.5 * step:
+                if b - last > 3.0 * step:
+                    # a tunnel longer than what is left of the span: its missing steps up to the
+                    # span are samples without a value (else a sequence just after a long tunnel
+                    # would be the current frame alone)
+                    g = 1
+                    while last + g * step <= span + 1e-9:
+                        entries[si, w] = gap_row
+                        refs[si, w] = (last + g * step) / s
+                        hdgs[si, w] = hdgs[si, w - 1]
+                        w += 1
+                        g += 1
                 break
             if b <= 0.0 and t == 0:
                 last = b
@@ -593,6 +646,8 @@ class SequenceMatcher:
         self.p = params
         self._max_scale = max(params.scales)
         self._scales = np.asarray(params.scales, dtype=np.float64)
+        # the scale whose samples orient the walk of (6.2): the one nearest 1 (trust the odometry)
+        self._walk_scale = int(np.argmin(np.abs(self._scales - 1.0)))
         self._cos_gate = math.cos(math.radians(params.walk_gate_deg))
         # entries needed: the longest query span (L * max scale) plus one spare
         self._m = int(math.ceil(params.length_m * self._max_scale / params.step_m)) + 3
@@ -772,7 +827,8 @@ class SequenceMatcher:
         entries, ref, hdg = plan
         out = np.full(candidates.shape[0], np.inf)
         _sequence_scores(
-            self._rows, entries, ref, hdg, np.ascontiguousarray(candidates, np.int64), self.nbr,
+            self._rows, entries, ref, hdg, self._walk_scale,
+            np.ascontiguousarray(candidates, np.int64), self.nbr,
             self.nbr_len, self.nbr_cos, self.nbr_sin, self.deg, float(self._cos_gate),
             float(self.p.tol_m), float(self.p.gap_penalty), out,
         )
