@@ -16,9 +16,12 @@ Faults it can play, for the tests of other parts:
 * ``autopilot`` / ``vehicle_type``: what its HEARTBEAT claims (a profile mismatch);
 * :func:`udp_flood`: datagrams at a target from another process.
 
-``yaw_model`` (a :class:`YawFusionModel`) fuses every ODOMETRY / VISION_POSITION_ESTIMATE it
-receives the way the profile's EKF does (docs/autopilot.md): the tests check how each autopilot
-reacts to a heading jump through it. It can also replay a real telemetry log (``.tlog``).
+``yaw_model`` (:func:`YawFusionModel`: hil/ekf_models) judges every ODOMETRY /
+VISION_POSITION_ESTIMATE it receives by the rules of the profile's EKF, as their sources have them
+(start conditions, timeout, reset handling, innovation gate, ground clamp, EKF3's rate limit).
+With a model, ATTITUDE reports the model's yaw once it is aligned, as a real autopilot reports its
+EKF's: what skynav reads back is what the EKF believes. It can also replay a real telemetry log
+(``.tlog``).
 """
 
 from __future__ import annotations
@@ -30,15 +33,22 @@ import socket
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, fields
+from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil  # noqa: E402
 from skynav.rotations import yaw_of_quaternion  # noqa: E402
 
+from .ekf_models import Ekf2YawModel, Ekf3YawModel  # noqa: E402
+from .ekf_models.common import YawState  # noqa: E402
+
 mavlink = mavutil.mavlink
 TAU = 2.0 * math.pi
+
+# the only ODOMETRY frames ArduPilot accepts (frame_id, child_frame_id)
+ARDUPILOT_ODOMETRY_FRAMES = (mavlink.MAV_FRAME_LOCAL_FRD, mavlink.MAV_FRAME_BODY_FRD)
 
 AUTOPILOT_TYPES = {"px4": mavlink.MAV_AUTOPILOT_PX4,
                    "ardupilot": mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA}
@@ -83,98 +93,19 @@ class Received:
         return usec * 1e-6
 
 
-@dataclass
-class YawFusionModel:
-    """A one-state model of how the autopilot's EKF treats an external yaw, with the rules of the
-    sources cited in docs/autopilot.md. Not an EKF: the yaw and its variance only, propagated with
-    the vehicle's true yaw rate and a gyro noise, corrected by each message through the
-    profile's noise floor and innovation gate.
+YawModel = Ekf2YawModel | Ekf3YawModel
 
-    px4 (EKF2 ``ev_yaw_control.cpp``): R = max(c20, EKF2_EVA_NOISE^2, eva_term, 0.01^2) with
-    ``eva_term`` = EKF2_EVA_NOISE itself in releases before PX4 PR 27342 (``eva_squared`` False)
-    and its square after; gate ``max(EKF2_HDG_GATE, 1)`` sigma; a new ``reset_counter`` resets the
-    yaw to the message; fusion failing for ``no_aid_timeout_s`` also resets (5 times at most).
 
-    ardupilot (``handle_odometry`` / ``AP_VisualOdom_MAV`` / EKF3 ``writeExtNavData``): angle error
-    = cbrt(c15^2 + c18^2 + c20^2) (<= 4.6) or sqrt(c15 + c18 + c20) (``angle_error`` "sqrt"),
-    clipped to [VISO_YAW_M_NSE, 1.5] rad and to >= 5 deg; gate EK3_YAW_I_GATE / 100 sigma; the first
-    sample aligns the yaw; ``reset_counter`` does nothing to the yaw.
-    """
-
-    profile: str
-    eva_noise: float = 0.0012  # EKF2_EVA_NOISE as set (rad per its metadata)
-    eva_squared: bool = False
-    hdg_gate: float = 2.6  # EKF2_HDG_GATE
-    no_aid_timeout_s: float = 1.0
-    yaw_m_nse: float = 0.05  # VISO_YAW_M_NSE (rad)
-    angle_error: str = "cbrt"
-    yaw_gate: float = 3.0  # EK3_YAW_I_GATE = 300
-    gyro_noise_rps: float = 0.015
-    yaw: float = math.nan
-    var: float = math.pi ** 2
-    accepted: int = 0
-    rejected: int = 0
-    resets: int = 0
-    history: list[tuple[float, float, float, bool]] = field(default_factory=list)
-    _last_t: float = math.nan
-    _last_reset: int | None = None
-    _last_fuse_t: float = math.nan
-    _resets_left: int = 5
-
-    def observation_variance(self, cov: list[float]) -> float:
-        """R (rad^2) the profile's EKF uses for a message with pose covariance ``cov``."""
-        if self.profile == "px4":
-            term = self.eva_noise ** 2 if self.eva_squared else self.eva_noise
-            return max(cov[20], self.eva_noise ** 2, term, 0.01 ** 2)
-        if self.angle_error == "sqrt":
-            err = math.sqrt(cov[15] + cov[18] + cov[20])
-        else:
-            err = (cov[15] ** 2 + cov[18] ** 2 + cov[20] ** 2) ** (1.0 / 3.0)
-        err = min(max(err, self.yaw_m_nse), 1.5)
-        err = max(err, math.radians(5.0))
-        return err * err
-
-    def predict(self, t: float, yaw_rate: float) -> None:
-        if math.isfinite(self._last_t) and math.isfinite(self.yaw):
-            dt = max(0.0, t - self._last_t)
-            self.yaw = (self.yaw + yaw_rate * dt) % TAU
-            self.var += self.gyro_noise_rps ** 2 * dt
-        self._last_t = t
-
-    def fuse(self, t: float, obs: float, cov: list[float], reset_counter: int,
-             yaw_rate: float = 0.0) -> bool:
-        """One message; True when fused (or reset to)."""
-        self.predict(t, yaw_rate)
-        r = self.observation_variance(cov)
-        reset = self._last_reset is not None and reset_counter != self._last_reset
-        self._last_reset = reset_counter
-        if not math.isfinite(self.yaw) or (self.profile == "px4" and reset):
-            return self._reset_to(t, obs, r, count=math.isfinite(self.yaw))
-        innov = math.remainder(obs - self.yaw, TAU)
-        s = self.var + r
-        gate = max(self.hdg_gate, 1.0) if self.profile == "px4" else max(self.yaw_gate, 1.0)
-        if innov * innov > gate * gate * s:
-            self.rejected += 1
-            self.history.append((t, self.yaw, r, False))
-            if (self.profile == "px4" and t - self._last_fuse_t > self.no_aid_timeout_s
-                    and self._resets_left > 0):
-                self._resets_left -= 1
-                return self._reset_to(t, obs, r, count=True)
-            return False
-        k = self.var / s
-        self.yaw = (self.yaw + k * innov) % TAU
-        self.var *= 1.0 - k
-        self.accepted += 1
-        self._last_fuse_t = t
-        self.history.append((t, self.yaw, r, True))
-        return True
-
-    def _reset_to(self, t: float, obs: float, r: float, count: bool) -> bool:
-        self.yaw, self.var = obs % TAU, r
-        self.resets += int(count)
-        self._last_fuse_t = t
-        self.history.append((t, self.yaw, r, True))
-        return True
+def YawFusionModel(profile: str, **kw: Any) -> YawModel:  # noqa: N802 (the name tests know)
+    """The estimator model of ``profile`` (hil/ekf_models: each rule with its source): PX4 EKF2
+    (:class:`Ekf2YawModel`) or ArduPilot EKF3 (:class:`Ekf3YawModel`). Keywords the other model
+    has are dropped, so one call can configure either; ``gyro_noise_rps`` and ``gyro_bias_rps``
+    go to the yaw state."""
+    cls: type[Ekf2YawModel] | type[Ekf3YawModel]
+    cls = {"px4": Ekf2YawModel, "ardupilot": Ekf3YawModel}[profile]
+    state_kw = {k: kw.pop(k) for k in ("gyro_noise_rps", "gyro_bias_rps") if k in kw}
+    names = {f.name for f in fields(cls) if not f.name.startswith("_")}
+    return cls(state=YawState(**state_kw), **{k: v for k, v in kw.items() if k in names})
 
 
 class FakeAutopilot:
@@ -194,7 +125,7 @@ class FakeAutopilot:
         attitude_gaps: list[tuple[float, float]] | None = None,
         yaw_rate_bias: float | Callable[[float], float] = 0.0,
         honour_interval_requests: bool = True,
-        yaw_model: YawFusionModel | None = None,
+        yaw_model: YawModel | None = None,
         signing_key: bytes | None = None,
         boot_clock_rate: float = 1.0,
     ) -> None:
@@ -289,13 +220,34 @@ class FakeAutopilot:
     def _fuse(self, now: float, msg: object) -> None:
         tr = self.truth()
         rate = tr.yaw_rate if tr is not None else 0.0
+        model = self.yaw_model
+        assert model is not None
         if msg.get_type() == "ODOMETRY":  # type: ignore[attr-defined]
+            frames = (msg.frame_id, msg.child_frame_id)  # type: ignore[attr-defined]
+            if model.profile == "ardupilot" and frames != ARDUPILOT_ODOMETRY_FRAMES:
+                # GCS_Common.cpp GCS_MAVLINK::handle_odometry returns unless LOCAL_FRD/BODY_FRD
+                with self._lock:
+                    model.record.dropped += 1
+                return
             obs = yaw_of_quaternion(msg.q)  # type: ignore[attr-defined]
             cov = list(msg.pose_covariance)  # type: ignore[attr-defined]
-        else:
+            stamp, quality = msg.time_usec, msg.quality  # type: ignore[attr-defined]
+        else:  # VISION_POSITION_ESTIMATE: no quality field (PX4 reads 0)
             obs, cov = msg.yaw, list(msg.covariance)  # type: ignore[attr-defined]
+            stamp, quality = msg.usec, 0  # type: ignore[attr-defined]
         with self._lock:
-            self.yaw_model.fuse(now, obs, cov, msg.reset_counter, rate)  # type: ignore[union-attr,attr-defined]
+            model.receive(now, int(stamp), obs, cov, msg.reset_counter,  # type: ignore[attr-defined]
+                          quality, rate)
+
+    def reported_yaw(self, tr: AutopilotTruth, now: float) -> float:
+        """The yaw ATTITUDE reports: the model's estimate once aligned, else the truth."""
+        model = self.yaw_model
+        if model is not None:
+            with self._lock:
+                yaw = model.yaw_at(now, tr.yaw_rate)
+            if math.isfinite(yaw):
+                return yaw
+        return tr.yaw
 
     def _tx_loop(self) -> None:
         next_data = next_att = time.monotonic()
@@ -313,7 +265,7 @@ class FakeAutopilot:
                     self._send_position_and_time(tr, boot_ms)
                 if (tr is not None and now >= next_att and self.attitude_rate_hz > 0
                         and not self._in_attitude_gap(now - self._boot)):
-                    self._send_attitude(tr, now - self._boot)
+                    self._send_attitude(tr, now - self._boot, self.reported_yaw(tr, now))
             if now >= next_data:
                 next_data += 1.0 / self.rate_hz
             if self.attitude_rate_hz > 0 and now >= next_att:
@@ -347,12 +299,12 @@ class FakeAutopilot:
             )
         )
 
-    def _send_attitude(self, tr: AutopilotTruth, t_since_start: float) -> None:
+    def _send_attitude(self, tr: AutopilotTruth, t_since_start: float, yaw: float) -> None:
         bias = self.yaw_rate_bias
         bias_now = bias(t_since_start) if callable(bias) else float(bias)
         self._send(
             self.conn.mav.attitude_encode(
-                self._boot_ms(), tr.roll, tr.pitch, math.remainder(tr.yaw, 2 * math.pi),
+                self._boot_ms(), tr.roll, tr.pitch, math.remainder(yaw, 2 * math.pi),
                 tr.roll_rate, tr.pitch_rate, tr.yaw_rate + bias_now,
             )
         )

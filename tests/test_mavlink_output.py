@@ -71,17 +71,24 @@ class Rig:
         self.fake = FakeAutopilot(self.port, fake_kw.pop("truth", lambda: None),
                                   autopilot=autopilot or profile, **fake_kw)
         self.profile = profile
+        self.outputs: list[MavlinkOutput] = []
+
+    def _attitude(self, sample) -> None:
+        # as the daemon's MAVLink component does: every ATTITUDE to every output
+        for out in self.outputs:
+            out.observe_autopilot_attitude(sample)
 
     async def __aenter__(self) -> Rig:
         self.fake.start()
         self.link = MavlinkLink(f"udpout:127.0.0.1:{self.port}", 1, timesync_interval_s=0,
-                                stream_rates_hz={})
+                                stream_rates_hz={}, on_attitude=self._attitude)
         await self.link.start()
         assert await self.link.wait_connected()
         return self
 
     async def meet(self, out: MavlinkOutput) -> None:
         """Heartbeats until the fake autopilot has answered with its own."""
+        self.outputs.append(out)
         for _ in range(200):
             out.publish_status(Degraded.NONE, True)
             await asyncio.sleep(0.02)
@@ -171,7 +178,9 @@ def test_odometry_stream_decoded_by_the_fake_autopilot(profile):
 
     async def main():
         async with Rig(profile) as rig:
-            out = MavlinkOutput(rig.link, profile, "odometry", heading_jump="reset")
+            # every tick, for both: this test is about the encoding (EKF3's spacing: below)
+            out = MavlinkOutput(rig.link, profile, "odometry", heading_jump="reset",
+                                ardupilot_min_spacing_s=0.0)
             await rig.meet(out)
             sent_t: list[float] = []
             t_start = time.monotonic()
@@ -230,7 +239,8 @@ def test_ardupilot_sqrt_firmware_gets_sigma_too():
 
     link = Link()
     out = MavlinkOutput(link, MavlinkOutputConfig(profile="ardupilot",
-                                                  ardupilot_angle_error="sqrt"))
+                                                  ardupilot_angle_error="sqrt",
+                                                  ardupilot_min_spacing_s=0.0))
     for sigma_deg in (0.5, 2.0, 7.0, 40.0):
         var = math.radians(sigma_deg) ** 2
         assert out.publish_estimate(estimate(time.monotonic(), 1.0, var))
@@ -295,7 +305,7 @@ def test_vision_position_estimate_with_attitude():
     async def main():
         async with Rig("ardupilot") as rig:
             vpe = MavlinkOutput(rig.link, "ardupilot", "vision_position_estimate",
-                                ardupilot_angle_error="sqrt")
+                                ardupilot_angle_error="sqrt", ardupilot_min_spacing_s=0.0)
             await rig.meet(vpe)
             att = type("A", (), {"roll": 0.1, "pitch": -0.2})()
             assert vpe.send_estimate(estimate(time.monotonic(), 5.5, 0.003, reset=300,
@@ -367,14 +377,15 @@ def test_time_usec_never_goes_back_and_the_autopilot_base_waits_for_timesync():
             return None if self.offset_us is None else round(t * 1e6) + self.offset_us
 
     link = Link()
-    local = MavlinkOutput(link, "ardupilot")
+    local = MavlinkOutput(link, "ardupilot", ardupilot_min_spacing_s=0.0)
     stamps = []
     for t in (874.0, 874.02, 874.02, 874.01, 874.04):  # a repeated and a late tick
         assert local.publish_estimate(estimate(t, 1.0, 1e-4))
         stamps.append(link.sent[-1].time_usec)
     assert stamps[0] == 874_000_000 and all(b > a for a, b in zip(stamps, stamps[1:],
                                                                     strict=False))
-    remote = MavlinkOutput(link, "ardupilot", time_base="autopilot")
+    remote = MavlinkOutput(link, "ardupilot", time_base="autopilot",
+                           ardupilot_min_spacing_s=0.0)
     assert not remote.publish_estimate(estimate(875.0, 1.0, 1e-4))  # no TIMESYNC yet: nothing
     assert remote.counts["suppressed_no_time_base"] == 1
     link.offset_us = -874_000_000  # the autopilot booted 874 s after us
@@ -412,7 +423,7 @@ def test_timesync_from_the_fake_autopilot_gives_its_time_base():
 # --------------------------------------------------------------------------- heading jumps
 
 
-def _jump_run(profile: str, heading_jump: str, seconds_after: float):
+def _jump_run(profile: str, heading_jump: str, seconds_after: float, attitude_hz: float = 0):
     """2 s of a wrong heading (truth + 60 deg, 2 deg sigma), then the ambiguity resolves: the
     heading jumps to the truth and reset_counter steps. The fake autopilot fuses every message
     with its profile's rules; returns its yaw error (deg) over time after the jump."""
@@ -421,7 +432,7 @@ def _jump_run(profile: str, heading_jump: str, seconds_after: float):
 
     async def main():
         async with Rig(profile, truth=still_truth(truth_yaw), yaw_model=model,
-                       attitude_rate_hz=0) as rig:
+                       attitude_rate_hz=attitude_hz) as rig:
             out = MavlinkOutput(rig.link, profile, heading_jump=heading_jump)
             await rig.meet(out)
             var = math.radians(2.0) ** 2
@@ -454,20 +465,23 @@ def test_px4_resets_its_yaw_at_once_on_the_reset_counter():
     assert model.rejected == 0
 
 
-def test_ardupilot_gets_the_jump_slewed_and_fuses_all_the_way():
-    out, model, after = _jump_run("ardupilot", "auto", 7.5)  # 60 deg at 10 deg/s: 6 s
-    assert out.counts["slewed"] > 200 and model.resets == 0
-    assert model.rejected == 0  # every slewed message passes EKF3's innovation gate
-    # the slew ends after 6 s; EKF3 then pulls its yaw in with its own gain (R >= 5 deg)
-    mid = [err for dt, err, _ in after if 4.9 < dt < 5.0]
-    final = [err for dt, err, _ in after if dt > 7.4]
-    assert mid and final and max(final) < 3.0 and max(final) < min(mid)
+def test_ardupilot_fuses_the_jump_through_its_gate_with_the_yaw_read_back():
+    """With the autopilot's ATTITUDE (its EKF's yaw) the output sends the new heading itself with
+    a variance that puts it inside EKF3's gate; as EKF3 comes over, the variance shrinks back."""
+    out, model, after = _jump_run("ardupilot", "auto", 6.0, attitude_hz=20)
+    assert out.counts["gate_widened"] > 10 and out.counts["slewed"] == 0
+    assert model.resets == 0 and model.record.dropped == 0  # 25 Hz: nothing under 20 ms
+    assert model.rejected == 0  # every message passes EKF3's innovation gate
+    # slowly at first, faster as the variance shrinks (to the end: tests/test_mavlink_resume.py)
+    mid = [err for dt, err, _ in after if 1.9 < dt < 2.0]
+    final = [err for dt, err, _ in after if dt > 5.5]
+    assert mid and final and max(final) < min(mid) - 10.0
 
 
 def test_ardupilot_without_slewing_is_stuck_on_the_old_heading():
     """The negative control: sending the jump at once, as for PX4, and EKF3 (no yaw reset on
     reset_counter) rejects every message at its gate; its yaw stays 60 deg off."""
     out, model, after = _jump_run("ardupilot", "reset", 2.0)
-    assert model.rejected > 80
+    assert model.rejected > 40  # 2 s at 25 Hz
     late = [err for dt, err, _ in after if dt > 1.5]
     assert late and min(late) > 55.0

@@ -1,7 +1,8 @@
 """The autopilot over MAVLink: one link, which is both an input (GNSS position and UTC time for the
 sun, attitude for tilt and propagation) and the output of the heading the autopilot fuses.
 
-    link -> GNSS, UTC, ATTITUDE (only with attitude.source = "autopilot": one attitude source)
+    link -> GNSS, UTC, ATTITUDE (to the bus only with attitude.source = "autopilot": one attitude
+            source; always to the output, which fits its heading into the autopilot's yaw gate)
     fixed-rate estimate -> ODOMETRY / VISION_POSITION_ESTIMATE;  STATUS -> HEARTBEAT (1 Hz)
 
 What it degrades: the autopilot lost (no accepted autopilot message for ``link_timeout_s``), a
@@ -14,10 +15,12 @@ from __future__ import annotations
 import ipaddress
 import os
 import re
+from collections.abc import Callable
 from typing import Any
 
 from skynav.drivers.device import DeviceState
 from skynav.drivers.mavlink import LinkConfigError, MavlinkLink, MavlinkLinkConfig, parse_url
+from skynav.drivers.samples import AttitudeSample
 
 from ..bus import Bus
 from ..component import Component
@@ -115,14 +118,26 @@ def link_settings(cfg: Config) -> tuple[MavlinkLinkConfig, MavlinkOutputConfig]:
     return link, output
 
 
-def _make(cfg: Config, **callbacks: Any) -> tuple[MavlinkLink, MavlinkOutput]:
-    """The link and the output (reads the signing key; opens nothing)."""
+def _make(cfg: Config, on_attitude: Callable[[AttitudeSample], None] | None = None,
+          **callbacks: Any) -> tuple[MavlinkLink, MavlinkOutput]:
+    """The link and the output (reads the signing key; opens nothing). Every ATTITUDE goes to the
+    output (the autopilot's own yaw, which its EKF gates our heading against), then to
+    ``on_attitude``."""
     link_cfg, output_cfg = link_settings(cfg)
+    outputs: list[MavlinkOutput] = []
+
+    def attitude(sample: AttitudeSample) -> None:
+        for out in outputs:
+            out.observe_autopilot_attitude(sample)
+        if on_attitude is not None:
+            on_attitude(sample)
+
     try:
-        link = MavlinkLink(link_cfg, **callbacks)
+        link = MavlinkLink(link_cfg, on_attitude=attitude, **callbacks)
     except (LinkConfigError, OSError) as exc:  # the signing key's content
         raise ConfigError(f"mavlink.signing_key is invalid ({exc})") from None
-    return link, MavlinkOutput(link, output_cfg)
+    outputs.append(MavlinkOutput(link, output_cfg))
+    return link, outputs[0]
 
 
 def check(cfg: Config, simulated: bool) -> None:

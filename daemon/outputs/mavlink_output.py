@@ -55,6 +55,7 @@ from dataclasses import dataclass
 from typing import Any, Literal, Protocol
 
 from pymavlink.dialects.v20 import common as mavlink
+from skynav.drivers.samples import AttitudeSample
 from skynav.estimates import Degraded, NavEstimate
 from skynav.rotations import quaternion_from_euler, wrap_2pi, wrap_pi
 
@@ -76,6 +77,26 @@ QUALITY_FLOOR_SIGMA_RAD = math.radians(30.0)
 JUMP_MIN_RAD = math.radians(5.0)
 # A valid heading after this long without one is checked for a jump (s).
 RESUME_GAP_S = 1.0
+# PX4 stops vision-yaw fusion after 2 x EV_MAX_INTERVAL (0.2 s, ekf.h) without a sample
+# (ev_control.cpp); a gap longer than EV_MAX_INTERVAL already fails its start conditions, so a
+# heading after this long is a restart (s).
+PX4_OUTAGE_S = 0.2
+# ... which needs the last fusion 1 s old (ev_yaw_control.cpp) and two samples < 0.2 s apart: the
+# reset_counter step that resets PX4's yaw is held until this long after the last message before
+# the outage, and at least PX4_RESTART_MIN_S after the resume (s).
+PX4_RESTART_AFTER_LAST_S = 1.2
+PX4_RESTART_MIN_S = 0.1
+# The innovation gates of the defaults: EKF2_HDG_GATE = 2.6, EK3_YAW_I_GATE = 300 (sigma).
+GATE_SIGMA = {"px4": 2.6, "ardupilot": 3.0}
+# A heading is sent with a variance that puts its innovation against the autopilot's own yaw at no
+# more than this fraction of the gate (covers the read-back's lag and the EKF's own variance).
+GATE_MARGIN = 0.8
+# The autopilot's yaw (ATTITUDE) is used while no older than this (s).
+READBACK_MAX_AGE_S = 0.5
+# EKF3 drops an external-nav sample less than 20 ms after the last one it took
+# (writeExtNavData, extNavIntervalMin_ms), on stamps in whole ms with the tick's jitter: the
+# ardupilot profile sends no two messages closer than this (s), 25 Hz from a 50 Hz publisher.
+EKF3_MIN_SPACING_S = 0.030
 # Within one time epoch time_usec only increases; a step back larger than this starts a new epoch.
 EPOCH_BACKSTEP_US = 100_000
 
@@ -150,6 +171,8 @@ class MavlinkOutputConfig:
     slew_rate_deg_s : how fast a slewed heading moves towards a new one (deg/s).
     ardupilot_angle_error : the firmware's angle-error formula, "cbrt" (ArduPilot <= 4.6; the safe
         default: exact there, conservative on newer firmware) or "sqrt".
+    ardupilot_min_spacing_s : the ardupilot profile sends no two messages closer than this (s;
+        EKF3's 20 ms minimum interval plus the tick's jitter; 0 sends every tick).
     """
 
     profile: Profile = "px4"
@@ -158,6 +181,7 @@ class MavlinkOutputConfig:
     heading_jump: HeadingJump = "auto"
     slew_rate_deg_s: float = 10.0
     ardupilot_angle_error: AngleError = "cbrt"
+    ardupilot_min_spacing_s: float = EKF3_MIN_SPACING_S
 
     def __post_init__(self) -> None:
         checks = (("profile", ("px4", "ardupilot")),
@@ -173,6 +197,11 @@ class MavlinkOutputConfig:
         rate = self.slew_rate_deg_s
         if not (isinstance(rate, (int, float)) and math.isfinite(rate) and 0 < rate <= 360):
             raise ValueError(f"mavlink slew_rate_deg_s {rate!r}: expected a number in (0, 360]")
+        spacing = self.ardupilot_min_spacing_s
+        if not (isinstance(spacing, (int, float)) and math.isfinite(spacing)
+                and 0 <= spacing <= 1):
+            raise ValueError(f"mavlink ardupilot_min_spacing_s {spacing!r}: expected a number "
+                             "in [0, 1] (s)")
 
     @property
     def jump_policy(self) -> Literal["reset", "slew"]:
@@ -205,6 +234,7 @@ class MavlinkOutput:
         heading_jump: HeadingJump = "auto",
         slew_rate_deg_s: float = 10.0,
         ardupilot_angle_error: AngleError = "cbrt",
+        ardupilot_min_spacing_s: float = EKF3_MIN_SPACING_S,
     ) -> None:
         if isinstance(profile, MavlinkOutputConfig):
             config = profile
@@ -215,7 +245,8 @@ class MavlinkOutput:
                 profile=profile, message=message,
                 time_base="local" if time_base == "auto" else time_base,  # type: ignore[arg-type]
                 heading_jump=heading_jump, slew_rate_deg_s=slew_rate_deg_s,
-                ardupilot_angle_error=ardupilot_angle_error)
+                ardupilot_angle_error=ardupilot_angle_error,
+                ardupilot_min_spacing_s=ardupilot_min_spacing_s)
         self.config = config
         self.link = link
         self.profile = config.profile
@@ -228,16 +259,24 @@ class MavlinkOutput:
             "HEARTBEAT": 0, "ODOMETRY": 0, "VISION_POSITION_ESTIMATE": 0, "suppressed": 0,
             "suppressed_invalid": 0, "suppressed_profile_mismatch": 0,
             "suppressed_no_time_base": 0, "send_failed": 0, "jumps": 0, "slewed": 0,
-            "time_epochs": 0,
+            "time_epochs": 0, "held_ekf3_interval": 0, "gate_widened": 0,
+            "px4_restarts": 0,
         }
         self._closed = False
         self._mismatch_logged: bool | None = None
         self._extra_resets = 0  # resets the output adds (jumps without a reset, time epochs)
         self._last_reset: int | None = None
+        self._last_reset_sent: int | None = None  # the reset_counter field of the last message
         self._last_sent_t = math.nan
         self._last_sent_h = math.nan
         self._slewing = False
         self._last_time_us: int | None = None
+        # the autopilot's own yaw (ATTITUDE): (t_mono, yaw rad, yaw rate rad/s)
+        self._autopilot_att: tuple[float, float, float] | None = None
+        # PX4 after an outage: the reset_counter value held until the restart is due, and when
+        self._held_reset: int | None = None
+        self._restart_due = math.nan
+        self._restart_jump = False
         if self.profile == "px4" and self.message == "vision_position_estimate":
             log.info("mavlink: PX4 reads no quality from VISION_POSITION_ESTIMATE; EKF2_EV_QMIN "
                      "must be 0 or every message is dropped")
@@ -288,6 +327,22 @@ class MavlinkOutput:
 
     send_heartbeat = publish_status  # the name older callers use
 
+    # ------------------------------------------------------------------ the autopilot's yaw
+    def observe_autopilot_attitude(self, sample: AttitudeSample) -> None:
+        """The autopilot's ATTITUDE (its EKF's attitude): the yaw it would compare our next
+        heading with. Feed it every decoded ATTITUDE; non-finite samples are ignored."""
+        if math.isfinite(sample.yaw) and math.isfinite(sample.t_mono):
+            rate = sample.yaw_rate if math.isfinite(sample.yaw_rate) else 0.0
+            self._autopilot_att = (sample.t_mono, sample.yaw, rate)
+
+    def autopilot_yaw(self, t_mono: float) -> float:
+        """The autopilot's yaw (rad) propagated to ``t_mono`` with its own yaw rate; NaN without
+        an ATTITUDE of the last ``READBACK_MAX_AGE_S``."""
+        att = self._autopilot_att
+        if att is None or not 0.0 <= t_mono - att[0] <= READBACK_MAX_AGE_S:
+            return math.nan
+        return wrap_2pi(att[1] + att[2] * (t_mono - att[0]))
+
     # ------------------------------------------------------------------ time
     def time_usec(self, t_mono: float) -> int | None:
         """``time_usec`` for a heading valid at our monotonic time ``t_mono`` (s); None when the
@@ -327,10 +382,19 @@ class MavlinkOutput:
             return self._suppress("invalid")
         if self._profile_mismatch():
             return self._suppress("profile_mismatch")
+        spacing = self.config.ardupilot_min_spacing_s
+        if (self.profile == "ardupilot" and spacing > 0
+                and est.t_mono - self._last_sent_t < spacing):
+            self.counts["held_ekf3_interval"] += 1  # EKF3 would drop it (writeExtNavData)
+            return False
         t_usec = self.time_usec(est.t_mono)
         if t_usec is None:
             return self._suppress("no_time_base")
+        resumed = est.t_mono - self._last_sent_t > PX4_OUTAGE_S  # False before the first
+        if resumed and self.profile == "px4":
+            self._begin_px4_restart(est)
         heading, var = self._heading_to_send(est)
+        var, reset = self._fit_the_gate(est, heading, var)
         roll, pitch = est.roll_rad, est.pitch_rad
         if not (math.isfinite(roll) and math.isfinite(pitch)):
             roll = pitch = 0.0
@@ -339,7 +403,6 @@ class MavlinkOutput:
                 roll, pitch = attitude.roll, attitude.pitch
         x, y, z = (v if math.isfinite(v) else 0.0 for v in (est.x_m, est.y_m, est.z_m))
         cov = self._covariance(est, var)
-        reset = (est.reset_counter + self._extra_resets) & 0xFF
         if self.message == "odometry":
             nan = math.nan
             msg = self.link.mav.odometry_encode(
@@ -359,6 +422,7 @@ class MavlinkOutput:
         self._last_sent_t = est.t_mono
         self._last_sent_h = heading
         self._last_reset = est.reset_counter
+        self._last_reset_sent = reset
         return True
 
     def _suppress(self, reason: str) -> bool:
@@ -382,6 +446,53 @@ class MavlinkOutput:
             cov[covariance_index(5, 5)] = yaw_var ** 0.75  # cbrt((sigma^1.5)^2) = sigma
         return cov
 
+    def _begin_px4_restart(self, est: NavEstimate) -> None:
+        """A valid heading after an outage, for PX4: EKF2 has stopped vision-yaw fusion and will
+        read no reset_counter until it has started it again through its gated ``fuseYaw``
+        (ev_yaw_control.cpp). Hold the counter, send the heading with a variance that passes the
+        gate (:meth:`_fit_the_gate`), and step the counter once the restart is certain."""
+        self._held_reset = self._last_reset_sent
+        self._restart_due = max(est.t_mono + PX4_RESTART_MIN_S,
+                                self._last_sent_t + PX4_RESTART_AFTER_LAST_S)
+        self._restart_jump = False
+        self.counts["px4_restarts"] += 1
+
+    def _fit_the_gate(self, est: NavEstimate, heading: float,
+                      var: float) -> tuple[float, int]:
+        """The variance and reset_counter to send with ``heading``.
+
+        A heading outside the autopilot's innovation gate around its own yaw is rejected in
+        flight by both EKFs, message after message. Where the autopilot's yaw is known (ATTITUDE),
+        the variance is widened just enough to put the heading inside the gate: the heading itself
+        is never altered, only its stated uncertainty, which shrinks back as the EKF comes over.
+        While a PX4 restart is pending (no ATTITUDE: a variance that passes any gap), the counter
+        is held; when it is due, it steps if the heading is still outside the gate (or its own
+        counter stepped), and EKF2 resets its yaw to the heading."""
+        reset = (est.reset_counter + self._extra_resets) & 0xFF
+        gate = GATE_SIGMA[self.profile] * GATE_MARGIN
+        ekf_yaw = self.autopilot_yaw(est.t_mono)
+        known = math.isfinite(ekf_yaw)
+        # without the autopilot's yaw only a pending PX4 restart assumes the worst gap
+        gap = abs(wrap_pi(heading - ekf_yaw)) if known else math.pi
+        outside = (known or self._held_reset is not None) and gap > gate * math.sqrt(var)
+        if self._held_reset is not None:
+            self._restart_jump |= outside or reset != self._held_reset
+            if est.t_mono < self._restart_due:
+                reset = self._held_reset
+            else:
+                if self._restart_jump and reset == self._held_reset:
+                    self._extra_resets += 1
+                    reset = (reset + 1) & 0xFF
+                self._held_reset = None
+                if reset != self._last_reset_sent:
+                    return var, reset  # PX4 resets to this heading: no gate to fit
+        elif reset != self._last_reset_sent and self.profile == "px4":
+            return var, reset
+        if outside:
+            self.counts["gate_widened"] += 1
+            var = max(var, (gap / gate) ** 2)
+        return var, reset
+
     def _heading_to_send(self, est: NavEstimate) -> tuple[float, float]:
         """The heading and variance to send now, after the profile's handling of jumps."""
         h, var = wrap_2pi(est.heading_rad), est.heading_var_rad2
@@ -389,18 +500,22 @@ class MavlinkOutput:
             return h, var
         dt = max(0.0, est.t_mono - self._last_sent_t)
         rate = est.yaw_rate_rps if math.isfinite(est.yaw_rate_rps) else 0.0
-        # where the autopilot's own yaw has gone since our last message (its gyro turned it)
-        predicted = self._last_sent_h + rate * min(dt, RESUME_GAP_S)
+        ekf_yaw = self.autopilot_yaw(est.t_mono)
+        known = math.isfinite(ekf_yaw)
+        # where the autopilot's own yaw is: read back, or where its gyro turned our last heading
+        predicted = ekf_yaw if known else self._last_sent_h + rate * min(dt, RESUME_GAP_S)
         jump = wrap_pi(h - predicted)
         big = abs(jump) > max(JUMP_MIN_RAD, 3.0 * math.sqrt(var))
         reset_stepped = self._last_reset is not None and est.reset_counter != self._last_reset
         resumed = dt > RESUME_GAP_S
         if big and (reset_stepped or resumed):
             self.counts["jumps"] += 1
-            if self._policy == "slew":
+            if self._policy == "slew" and not known:
                 self._slewing = True
-            elif not reset_stepped:
+            elif not reset_stepped and self._held_reset is None and self._policy == "reset":
                 self._extra_resets += 1  # tell EKF2 to reset its yaw instead of gating it
+        if known:
+            self._slewing = False  # the gate is fitted around the autopilot's yaw instead
         if not self._slewing:
             return h, var
         step = self._slew_rate * min(dt, 0.1)
