@@ -515,6 +515,7 @@ def from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Config:
     try:
         typed = _typed_sections(sections)
         _check_template_fits_camera(model, typed["camera"])
+        _check_mavlink_time_base(sections["mavlink"])
     except ConfigError as exc:
         raise ConfigError(f"{source}: {exc}") from None
     return Config(sections=sections, model=model, source=source, **typed)
@@ -531,6 +532,15 @@ def _check_template_fits_camera(model: NavParams, cam: CameraSection) -> None:
             raise _invalid(f"model.{key}", size,
                            f"at most camera.{limit[0]} ({limit[1]} px): the template is the "
                            "camera image shrunk")
+
+
+def _check_mavlink_time_base(mc: Mapping[str, Any]) -> None:
+    """PX4 maps every ODOMETRY time_usec with its own TIMESYNC offset once that has converged
+    (``Timesync::sync_stamp``): a stamp already on PX4's clock would be mapped twice."""
+    if mc["time_base"] == "autopilot" and mc["profile"] == "px4":
+        raise _invalid("mavlink.time_base", "autopilot",
+                       '"local" with mavlink.profile = "px4" (PX4 maps time_usec with its own '
+                       "TIMESYNC offset; the autopilot base would be mapped twice)")
 
 
 def _model(values: Mapping[str, Any], source: str) -> NavParams:

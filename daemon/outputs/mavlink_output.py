@@ -194,6 +194,10 @@ class MavlinkOutputConfig:
             if value not in options:
                 raise ValueError(f"mavlink {name} {value!r}: expected "
                                  + " or ".join(repr(o) for o in options))
+        if self.time_base == "autopilot" and self.profile == "px4":
+            raise ValueError('mavlink time_base "autopilot" with profile "px4": PX4 maps '
+                             "time_usec with its own TIMESYNC offset, the time would be mapped "
+                             'twice; use "local"')
         rate = self.slew_rate_deg_s
         if not (isinstance(rate, (int, float)) and math.isfinite(rate) and 0 < rate <= 360):
             raise ValueError(f"mavlink slew_rate_deg_s {rate!r}: expected a number in (0, 360]")
