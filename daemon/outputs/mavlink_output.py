@@ -7,8 +7,9 @@ Timing. The estimate is the heading *propagated to the publish tick* (``est.t_mo
 correction (``correct_offboard_timestamp_usec_to_ms``). Both then subtract their delay parameter,
 which must therefore be the transport delay only: ``EKF2_EV_DELAY = 0``, ``VISO_DELAY_MS = 0``.
 ``time_usec`` is our monotonic clock by default (``time_base = "local"``) and never goes back;
-``"autopilot"`` sends the autopilot's clock from our TIMESYNC estimate, nothing fusable before it
-has converged, and a new time epoch (with a reset) if the autopilot's clock restarts.
+``"autopilot"`` (ardupilot only: PX4 would map it a second time) sends the autopilot's clock from
+our TIMESYNC estimate, nothing fusable before it has converged, and a new time epoch (with a
+reset) if the autopilot's clock restarts.
 
 Frames. ``px4``: ``frame_id = MAV_FRAME_LOCAL_NED`` (a north-aligned frame, so EKF2 fuses an
 absolute yaw), ``child_frame_id = MAV_FRAME_BODY_FRD``. ``ardupilot``: ``MAV_FRAME_LOCAL_FRD`` /
@@ -25,13 +26,23 @@ it folds them depends on the firmware (``ardupilot_angle_error``): ``"sqrt"`` (s
 stored master branch) gets the yaw variance itself; ``"cbrt"`` (cbrt of the sum of squares,
 ArduPilot 4.6 and earlier) gets sigma^1.5 at [20], so that cbrt(c20^2) = sigma.
 
-Resets. A heading jump (ambiguity resolved, relocalization: the estimate's ``reset_counter``
-steps, or a valid heading resumes far from the last one) is handled per profile
-(``heading_jump``): ``"reset"`` (PX4 default) sends the new heading at once with a new
-``reset_counter``, which EKF2 answers with a yaw reset (``ev_yaw_control.cpp``); ``"slew"``
-(ArduPilot default) moves the sent heading towards the new one at ``slew_rate_deg_s`` and adds the
-remaining gap to the variance, because EKF3 treats ``reset_counter`` as a position reset only and
-would reject the jump at its yaw innovation gate.
+Resets, outages, the gate (docs/autopilot.md has the sources). Both EKFs gate our heading against
+their own yaw and, in flight, reject it outside the gate message after message. The output reads
+the autopilot's yaw back from ATTITUDE (:meth:`MavlinkOutput.observe_autopilot_attitude`) and
+sends a heading outside 0.8 of the gate as it is, with its variance widened to fit inside the gate.
+A heading jump (the estimate's ``reset_counter`` steps, or a valid heading resumes far from the
+last one) is answered per profile (``heading_jump``): ``"reset"`` (PX4 default) sends a new
+``reset_counter``, which EKF2 answers with a yaw reset while vision yaw is running. After an outage
+(> 0.2 s) EKF2 has stopped vision yaw and reads no ``reset_counter`` until it restarts it through
+its gate, 1 s after its last fusion at the earliest: the output holds the counter, fits the gate,
+and steps the counter 1.2 s after its last message before the outage. ``"slew"`` (ArduPilot
+default, whose EKF3 treats ``reset_counter`` as a position reset only) relies on the gate fitting;
+without ATTITUDE it falls back to moving the sent heading at ``slew_rate_deg_s`` with the remaining
+gap added to the variance.
+
+Rate. EKF3 drops a sample less than 20 ms after the last one it took (``writeExtNavData``); with
+the ticks' jitter, the ardupilot profile sends no two messages closer than
+``ardupilot_min_spacing_s`` (30 ms: 25 Hz from the 50 Hz publisher).
 
 Nothing fusable is sent while the heading is invalid or not finite, while the profile does not
 match the autopilot's HEARTBEAT (``Degraded.PROFILE_MISMATCH``), or (``time_base = "autopilot"``)
