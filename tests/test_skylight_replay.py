@@ -193,12 +193,15 @@ def test_band_table_puts_samples_in_their_band():
     for alt, err, valid in ((10.0, 1.0, True), (10.0, 3.0, True), (50.0, 2.0, True),
                             (50.0, math.nan, False), (-10.0, math.nan, False)):
         rows.append({"valid": valid, "error_deg": err, "error_recording_offset_deg": err,
-                     "sigma_deg": 2.0, "sun_altitude_deg": alt, "recording": 2})
+                     "error_imu_init_offset_deg": err / 2, "sigma_deg": 2.0,
+                     "sun_altitude_deg": alt, "recording": 2})
     bands = {tuple(b["sun_altitude_deg"]): b for b in band_table(rows)}
     assert set(bands) == {(-90.0, 0.0), (0.0, 15.0), (45.0, 60.0)}
     low = bands[(0.0, 15.0)]
     assert low["frames"] == 2 and low["heading_median_deg"] == pytest.approx(2.0)
     assert low["sigma_coverage_1"] == pytest.approx(0.5)  # 1 of 2 within 2 deg
+    assert low["sigma_coverage_imu_init_1"] == pytest.approx(1.0)  # 0.5 and 1.5 deg: both
+    assert low["median_deg_imu_init_offset"] == pytest.approx(1.0)
     assert bands[(45.0, 60.0)]["valid_fraction"] == pytest.approx(0.5)
     assert bands[(-90.0, 0.0)]["valid_fraction"] == 0.0
 

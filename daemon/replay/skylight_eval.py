@@ -29,6 +29,13 @@ References (the IMU yaw is counter-clockwise positive, so heading = offset - imu
   recording's UTC start is a model good to +-4..10 min (up to 6 deg of sun azimuth at noon).
   It also removes any compass error that is constant over a whole turn, so it is never used for
   the failed-session test.
+* IMU-initialisation reference: one offset per run of recordings between two IMU
+  initialisations, which the recordings show themselves (``imu_initialisations``): a freshly
+  initialised IMU starts its first recording at |yaw| < 0.3 deg, while "turn back to IMU zero"
+  before the others stops 0.35-0.65 deg short (every session of dev). It removes the steps of the
+  re-initialisations, found without the compass, and keeps everything else (the drift inside a
+  run, the UTC model's error, a compass error that changes between recordings) charged to the
+  compass: 3 or 4 offsets per session against 12 for the recording reference.
 
 Sigma coverage: the fraction of valid samples whose |error| is within 1, 2, 3 declared sigma.
 ``sigma_coverage_k`` uses the recording reference (the reference's own errors removed, a
@@ -80,7 +87,7 @@ LOG_COLUMNS = (
     "session", "half", "open_sky", "recording", "t_s", "unix_time_s", "imu_yaw_deg",
     "sun_azimuth_deg", "sun_altitude_deg", "psi_deg", "sigma_deg", "valid", "status",
     "resolved_by", "n_units_used", "reference_deg", "error_deg", "error_recording_offset_deg",
-    "step_ms",
+    "imu_init", "error_imu_init_offset_deg", "step_ms",
 )
 
 
@@ -167,6 +174,24 @@ def _previous_sessions(sessions: Sequence[Session]) -> dict[str, Session]:
     return out
 
 
+# A recording whose first IMU yaw is within this of zero starts a new IMU initialisation (deg).
+IMU_INIT_START_DEG = 0.3
+
+
+def imu_initialisations(first_yaw_deg: Sequence[float]) -> list[int]:
+    """The IMU initialisation (0, 1, ...) each recording of a session belongs to, from the first
+    IMU yaw of each recording (deg, in order): the first recording starts one, and so does any
+    recording that starts within ``IMU_INIT_START_DEG`` of zero (a fresh IMU); the others were
+    turned back to the IMU's zero, which the robot's controller leaves 0.35-0.65 deg short."""
+    out: list[int] = []
+    block = -1
+    for k, y in enumerate(first_yaw_deg):
+        if k == 0 or abs(y) < IMU_INIT_START_DEG:
+            block += 1
+        out.append(block)
+    return out
+
+
 def _stats(err: np.ndarray) -> tuple[float, float]:
     if err.size == 0:
         return math.nan, math.nan
@@ -189,6 +214,8 @@ def _columns(rows: list[dict[str, object]]) -> dict[str, np.ndarray]:
         "valid": np.array([bool(r["valid"]) for r in rows], dtype=bool),
         "err": np.array([float(r["error_deg"]) for r in rows]),
         "err_rec": np.array([float(r["error_recording_offset_deg"]) for r in rows]),
+        "err_init": np.array([float(r.get("error_imu_init_offset_deg", math.nan))  # type: ignore[arg-type]
+                              for r in rows]),
         "sigma": np.array([float(r["sigma_deg"]) for r in rows]),
         "alt": np.array([float(r["sun_altitude_deg"]) for r in rows]),
         "rec": np.array([int(r["recording"]) for r in rows]),
@@ -204,6 +231,8 @@ def _error_keys(c: dict[str, np.ndarray], sel: np.ndarray) -> dict[str, object]:
     med_r, p95_r = _stats(c["err_rec"][valid])
     cov = sigma_coverage(c["err_rec"][valid], c["sigma"][valid])
     cov_s = sigma_coverage(c["err"][valid], c["sigma"][valid])
+    med_i, p95_i = _stats(c["err_init"][valid])
+    cov_i = sigma_coverage(c["err_init"][valid], c["sigma"][valid])
     n = int(sel.sum())
     return {
         "frames": n,
@@ -224,6 +253,11 @@ def _error_keys(c: dict[str, np.ndarray], sel: np.ndarray) -> dict[str, object]:
         "sigma_coverage_session_1": cov_s[0],
         "sigma_coverage_session_2": cov_s[1],
         "sigma_coverage_session_3": cov_s[2],
+        "median_deg_imu_init_offset": med_i,
+        "p95_deg_imu_init_offset": p95_i,
+        "sigma_coverage_imu_init_1": cov_i[0],
+        "sigma_coverage_imu_init_2": cov_i[1],
+        "sigma_coverage_imu_init_3": cov_i[2],
     }
 
 
@@ -365,6 +399,22 @@ def evaluate_session(
             err_rec[sel] = np.degrees(np.abs(wrap_pi_array(psi[sel] - (off_r - yaw[sel]))))
     for r, e_r in zip(rows, err_rec, strict=True):
         r["error_recording_offset_deg"] = float(e_r)
+    # The IMU-initialisation reference: the same, over the runs between IMU initialisations.
+    blocks = dict(zip((rec.index for rec in session.recordings),
+                      imu_initialisations([float(rec.imu_yaw_deg[0]) if rec.n_samples else 1.0
+                                           for rec in session.recordings]), strict=True))
+    block_no = np.array([blocks[int(n)] for n in rec_no])
+    err_init = np.full(len(rows), np.nan)
+    init_offsets = {}
+    for number in np.unique(block_no):
+        sel = (block_no == number) & valid
+        if sel.any():
+            off_b = circular_median(psi[sel] + yaw[sel])
+            init_offsets[int(number)] = math.degrees(float(wrap_pi_array(off_b - offset)))
+            err_init[sel] = np.degrees(np.abs(wrap_pi_array(psi[sel] - (off_b - yaw[sel]))))
+    for r, e_i, b in zip(rows, err_init, block_no, strict=True):
+        r["error_imu_init_offset_deg"] = float(e_i)
+        r["imu_init"] = int(b)
     by = [str(r["resolved_by"]) for r in rows if r["valid"]]
     summary: dict[str, object] = {
         "session": session.name,
@@ -376,6 +426,8 @@ def evaluate_session(
         "failed": failed,
         **_error_keys(_columns(rows), np.ones(len(rows), dtype=bool)),
         "recording_offsets_deg": rec_offsets,
+        "imu_initialisations": {int(k): int(v) for k, v in blocks.items()},
+        "imu_init_offsets_deg": init_offsets,
         "resolved_by": {name: by.count(name) for name in sorted(set(by))},
         "calibrated_units": [int(i) for i in np.flatnonzero(cal.fitted)],
         "gains": np.round(gains, 4).tolist(),
@@ -619,8 +671,8 @@ def format_band_table(bands: list[dict[str, object]]) -> str:
     lines = [
         "| sun alt [deg] | samples | valid | median / p95 [deg] | median / p95, rec. ref. [deg] "
         "| false valid | sigma median [deg] | sigma cov. 1/2/3 (rec. ref.) "
-        "| sigma cov. 1/2/3 (session ref.) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| sigma cov. 1/2/3 (session ref.) | sigma cov. 1/2/3 (IMU-init ref.) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for b in bands:
         lo, hi = b["sun_altitude_deg"]  # type: ignore[misc]
@@ -634,7 +686,10 @@ def format_band_table(bands: list[dict[str, object]]) -> str:
             f"{_f(b['sigma_coverage_3'], '%.3f')} "
             f"| {_f(b['sigma_coverage_session_1'], '%.3f')} / "
             f"{_f(b['sigma_coverage_session_2'], '%.3f')} / "
-            f"{_f(b['sigma_coverage_session_3'], '%.3f')} |"
+            f"{_f(b['sigma_coverage_session_3'], '%.3f')} "
+            f"| {_f(b['sigma_coverage_imu_init_1'], '%.3f')} / "
+            f"{_f(b['sigma_coverage_imu_init_2'], '%.3f')} / "
+            f"{_f(b['sigma_coverage_imu_init_3'], '%.3f')} |"
         )
     return "\n".join(lines)
 
@@ -650,7 +705,12 @@ def _headline(name: str, m: dict[str, object]) -> str:
         f"{_f(m.get('sigma_coverage_2'), '%.3f')} / {_f(m.get('sigma_coverage_3'), '%.3f')} "
         f"(session ref. {_f(m.get('sigma_coverage_session_1'), '%.3f')} / "
         f"{_f(m.get('sigma_coverage_session_2'), '%.3f')} / "
-        f"{_f(m.get('sigma_coverage_session_3'), '%.3f')})"
+        f"{_f(m.get('sigma_coverage_session_3'), '%.3f')}; IMU-init ref. "
+        f"{_f(m.get('sigma_coverage_imu_init_1'), '%.3f')} / "
+        f"{_f(m.get('sigma_coverage_imu_init_2'), '%.3f')} / "
+        f"{_f(m.get('sigma_coverage_imu_init_3'), '%.3f')}, median / p95 "
+        f"{_f(m.get('median_deg_imu_init_offset'), '%.2f')} / "
+        f"{_f(m.get('p95_deg_imu_init_offset'), '%.2f')})"
     )
 
 
