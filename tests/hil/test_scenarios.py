@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from skynav.estimates import Degraded
+from skynav.hil.fake_autopilot import YawFusionModel
 from skynav.hil.rover_sim import CloudEpisode, SimConfig
 from skynav.hil.scenarios import (
     HilRun,
@@ -128,7 +129,14 @@ def test_nominal_heading_rate_and_zenoh(run: HilRun) -> None:
 
 # --------------------------------------------------------------------------------------- clouds
 def test_clouds_invalidate_then_recover(run: HilRun) -> None:
+    """Also judged by the profile's EKF (hil/ekf_models), in the air, whose gyro drifts 1 deg/s
+    while the cloud hides the sky: vision yaw stops after 0.4 s without data, and the heading
+    that resumes 10 deg from the EKF's yaw (outside its gate) must get fused again."""
     healthy_first(run)
+    profile = run.config_dict()["mavlink"].get("profile", "px4")
+    model = YawFusionModel(profile, gyro_bias_rps=math.radians(1.0))
+    run.rig.fake_autopilot.yaw_model = model
+    time.sleep(2.0)
     clear_sigma = np.median(run.yaw_sigma_deg(since=time.monotonic() - 5.0))
     sf = run.speed_factor
     t_on = time.monotonic()
@@ -160,6 +168,16 @@ def test_clouds_invalidate_then_recover(run: HilRun) -> None:
         assert sig_during.max() > clear_sigma
     assert recover is not None and first_odo is not None and first_odo <= 5.0
     assert percentile(err_after, 95) <= CLEAR_SKY_P95_DEG
+    run.rig.fake_autopilot.yaw_model = None
+    ekf_err = [abs(math.remainder(yaw - run.rig.truth_at_mono(t).heading_rad,
+                                   2 * math.pi))
+               for t, yaw, _r, _ok in model.history if t > t_end]
+    print(f"[clouds] {profile} EKF model: {model.record.stops} stop(s), "
+          f"{model.record.starts} start(s), {model.rejected} rejected, {model.resets} reset(s); "
+          f"EKF yaw error after the sky cleared, max {math.degrees(max(ekf_err)):.2f} deg")
+    if profile == "px4":
+        assert model.record.stops >= 1 and model.record.starts >= 2 and model.ev_yaw
+    assert ekf_err and math.degrees(max(ekf_err)) < 3.0
 
 
 # --------------------------------------------------------------------------------------- sensor
