@@ -20,6 +20,8 @@ import time
 import pytest
 from ekf_sim import SimLink, outcomes_after, run_scenario
 from pymavlink.dialects.v20 import common as mavlink
+from pymavlink.quaternion import Quaternion
+from skynav.drivers.samples import AttitudeSample
 from skynav.hil.ekf_models import YawOutcome
 from skynav.hil.fake_autopilot import YawFusionModel
 from skynav.outputs.mavlink_output import MavlinkOutput
@@ -182,3 +184,58 @@ def test_resume_after_an_outage_over_udp(profile, airborne):
         assert settled_at(after, 1.0) < 4.5 and out.counts["px4_restarts"] == 1
     else:  # EKF3 comes over within its gate, slowly at first (the sim runs it to the end)
         assert after[0][1] > 50.0 and after[-1][1] < after[0][1] - 5.0
+
+
+# --------------------------------------------------------------------------- the output's rules
+
+
+def _att(t: float, yaw: float) -> AttitudeSample:
+    return AttitudeSample(t, 0.0, 0.0, yaw, 0.0, 0.0, 0.0, source="autopilot")
+
+
+def _sent(link: SimLink):
+    return mavlink.MAVLink(None).parse_buffer(link.wire[-1])[0]
+
+
+def test_the_variance_is_widened_to_fit_the_gate_and_only_with_the_autopilots_yaw():
+    """A heading 30 deg from the autopilot's yaw: var = (gap / (0.8 x 2.6))^2 for PX4 at [20];
+    ArduPilot's cbrt firmware gets sigma^1.5 of (gap / (0.8 x 3))^2. The heading is unchanged.
+    Without ATTITUDE nothing is widened."""
+    var = (2 * DEG) ** 2
+    for profile, gate in (("px4", 2.6), ("ardupilot", 3.0)):
+        link = SimLink(profile)
+        out = MavlinkOutput(link, profile)
+        assert out.publish_estimate(estimate(10.0, TRUTH, var))
+        out.observe_autopilot_attitude(_att(10.05, TRUTH - 30 * DEG))
+        assert out.publish_estimate(estimate(10.1, TRUTH, var))
+        msg = _sent(link)
+        want = (30 * DEG / (0.8 * gate)) ** 2
+        got = msg.pose_covariance[20] if profile == "px4" else msg.pose_covariance[20] ** (4 / 3)
+        assert got == pytest.approx(want, rel=1e-4)
+        assert angle_diff(Quaternion(list(msg.q)).euler[2], TRUTH) < 1e-6
+        assert out.counts["gate_widened"] == 1
+    blind = SimLink("px4")
+    out = MavlinkOutput(blind, "px4")
+    for t in (10.0, 10.02):
+        out.publish_estimate(estimate(t, TRUTH, var))
+    assert _sent(blind).pose_covariance[20] == pytest.approx(var, rel=1e-6)
+
+
+def test_px4_holds_the_reset_counter_until_the_restart_is_certain():
+    """After 0.5 s without a heading the estimate's new reset_counter is held (EKF2 would
+    swallow it) until 1.2 s after the last message before the outage, then sent once."""
+    link = SimLink("px4")
+    out = MavlinkOutput(link, "px4")
+    var = (2 * DEG) ** 2
+    out.publish_estimate(estimate(10.0, WRONG, var, reset=0))
+    counters, variances = [], []
+    for k in range(40):  # resume at 10.5 s, 50 Hz, the estimate's counter already stepped
+        t = 10.5 + k / 50
+        out.publish_estimate(estimate(t, TRUTH, var, reset=1))
+        counters.append((round(t, 2), _sent(link).reset_counter))
+        variances.append(_sent(link).pose_covariance[20])
+    held = [t for t, c in counters if c == 0]
+    assert held and max(held) < 11.2 and min(t for t, c in counters if c == 1) >= 11.2
+    # while held, with no ATTITUDE, a variance that passes any gap
+    assert variances[0] == pytest.approx((math.pi / (0.8 * 2.6)) ** 2, rel=1e-4)
+    assert variances[-1] == pytest.approx(var, rel=1e-6)  # after the reset: its own sigma
