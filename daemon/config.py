@@ -365,8 +365,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "link_timeout_s": Key(3.0, _real(0.5, 60),
                               "no accepted autopilot message for this long = link lost"),
         "time_base": Key("local", Choice(("local", "autopilot")),
-                         "clock of time_usec: ours (both autopilots map it) or the autopilot's "
-                         "from TIMESYNC (nothing fusable before it converges)"),
+                         "clock of time_usec: ours (both autopilots map it) or, ardupilot only, "
+                         "the autopilot's from TIMESYNC (nothing fusable before it converges)"),
         "heading_jump": Key("auto", Choice(("auto", "reset", "slew")),
                             "a heading jump: reset (PX4 resets its yaw), slew (ArduPilot gates "
                             "jumps), auto = by profile"),
