@@ -42,7 +42,7 @@ from .config_sections import (
 from .core.errors import ParameterError, short_repr
 from .core.params import FIELD_SPECS, NavParams
 from .core.validation import Choice, Flag, Int, Real, Text
-from .outputs import zenoh_session
+from .outputs import ros2_graph, zenoh_session
 from .publisher import FINE_WAITS
 from .safe_files import existing_kind_problem, read_small_file, regular_file_problem
 
@@ -285,6 +285,25 @@ class Key:
         return value, self.check(value)
 
 
+def _ros2_namespace(v: Any) -> str | None:
+    accepted = '"" or an absolute ROS name such as /rover1'
+    if not isinstance(v, str):
+        return accepted
+    try:
+        ros2_graph.check_namespace(v)
+    except ros2_graph.Ros2NameError:
+        return accepted
+    return None
+
+
+def _ros2_name(what: str) -> Check:
+    def check(v: Any) -> str | None:
+        accepted = f"a {what}: letters, digits and _, not starting with a digit"
+        return None if isinstance(v, str) and ros2_graph.is_name(v) else accepted
+
+    return check
+
+
 _LATITUDE = Real(-90, 90, allow_nan=True, nan_means="from GNSS")
 _LONGITUDE = Real(-180, 360, allow_nan=True, nan_means="from GNSS")
 
@@ -411,6 +430,20 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "signing_key_id": Key("", zenoh_session.key_id_problem,
                               'the id consumers look the key up by ("": the vehicle name)'),
         "open_timeout_s": Key(5.0, _real(0.1, 120), "bound on opening the Zenoh session (s)"),
+    },
+    "ros2": {
+        "enabled": Key(False, Flag(), "publish as a ROS 2 node over rmw_zenoh, through the "
+                       "[zenoh] session (docs/ros2.md)"),
+        "domain_id": Key(0, Int(0, 232), "ROS_DOMAIN_ID of the ROS 2 graph to join"),
+        "namespace": Key("", _ros2_namespace, 'node namespace, e.g. /rover1 ("": none)'),
+        "node_name": Key("skynav", _ros2_name("node name"), "ROS 2 node name"),
+        "world_frame": Key("map", _ros2_name("frame id"),
+                           "frame of the pose, ENU (REP 105: map, it jumps on relocalization)"),
+        "body_frame": Key("base_link", _ros2_name("frame id"), "the vehicle's body frame (FLU)"),
+        "publish_tf": Key(True, Flag(), "publish world_frame -> body_frame on /tf (off when "
+                          "robot_localization owns the tree)"),
+        "distro": Key("jazzy", Choice(("jazzy", "kilted")),
+                      "message definitions and type hashes of this ROS 2 distribution"),
     },
     "publisher": {
         "rate_hz": Key(50.0, _real(1, 400), "fixed output rate (Hz)"),

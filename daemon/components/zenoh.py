@@ -100,4 +100,5 @@ def build(ctx: BuildContext) -> list[Component]:
     # the daemon's own UTC (null in the payloads while it is not trusted)
     output = make_output(ctx.cfg, map_provider=snapshot,
                          unix_clock=lambda: time_source.unix_time(time.monotonic()))
+    ctx.shared["zenoh_output"] = output  # its session carries the ROS 2 output (ros2.py)
     return [ZenohComponent(ctx.bus, output)]

@@ -372,6 +372,12 @@ class ZenohOutput:
         return self._session is not None
 
     @property
+    def session(self) -> zenoh.Session | None:
+        """The open Zenoh session (None when closed), for another output that publishes through
+        the same endpoints and security (the ROS 2 output); its owner stays this output."""
+        return self._session
+
+    @property
     def session_id(self) -> str:
         """The open session's Zenoh id (hex), as carried in every attachment; "" when closed."""
         return self._signer.session_id if self._signer is not None else ""
