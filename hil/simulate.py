@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from skynav.config import Config, from_dict
+from skynav.config import Config, defaults, from_dict
 from skynav.rotations import yaw_of_quaternion
 from skynav.supervisor import Supervisor
 from skynav.topics import CoreStep
@@ -39,16 +39,31 @@ def simulated_config(base: Config, rig: SimRig, work_dir: Path) -> Config:
     data["camera"].update(source="simulated")
     data["attitude"].update(source="autopilot")
     data["mavlink"].update(enabled=True, url=f"udpout:127.0.0.1:{rig.mavlink_port}")
-    data["zenoh"].update(
-        enabled=True,
-        mode="peer",
-        connect=[],
-        listen=[f"tcp/127.0.0.1:{rig.zenoh_port}"],
-        multicast_scouting=False,
-    )
+    if data["zenoh"] == defaults()["zenoh"]:  # no [zenoh] of the user's: a free loopback port
+        data["zenoh"].update(
+            enabled=True,
+            mode="peer",
+            connect=[],
+            listen=[f"tcp/127.0.0.1:{rig.zenoh_port}"],
+            multicast_scouting=False,
+        )
+    # else the file's [zenoh] as written (e.g. a client of a router); [ros2] is always the file's
     data["site"].update(latitude_deg=rig.cfg.latitude_deg, longitude_deg=rig.cfg.longitude_deg)
     data["model"] = {f: getattr(base.model, f) for f in base.model.__dataclass_fields__}
     return from_dict(data, source=f"{base.source} (simulated)")
+
+
+def zenoh_line(cfg: Config) -> str:
+    """Where a reader finds the simulated daemon: its Zenoh endpoints, key prefix and key id."""
+    z = cfg["zenoh"]
+    if not z["enabled"]:
+        return "zenoh: disabled"
+    where = ", ".join([*(f"listening on {e}" for e in z["listen"]),
+                       *(f"connecting to {e}" for e in z["connect"])]) or "no endpoints"
+    key_id = z["signing_key_id"] or cfg.vehicle.name
+    signing = f"signed, key id {key_id}" if z["signing_key"] else "unsigned (no signing_key)"
+    ros2 = (f"; ROS 2 domain {cfg['ros2']['domain_id']}" if cfg["ros2"]["enabled"] else "")
+    return (f"zenoh: {z['mode']} {where}; keys skynav/{cfg.vehicle.name}/...; {signing}{ros2}")
 
 
 @dataclass
@@ -93,6 +108,7 @@ async def run_simulated(
     sim_cfg.laps = max(1, math.ceil(duration_s * 1.5 / lap_s))
     rig = SimRig(sim_cfg, work_dir, speed_factor=base.simulation.speed_factor)
     cfg = simulated_config(base, rig, work_dir)
+    log.info("%s", zenoh_line(cfg))
     steps = StepLog()
     rig.start()
     try:

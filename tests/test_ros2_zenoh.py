@@ -20,6 +20,7 @@ import time
 
 import numpy as np
 import pytest
+from ros2_testkit import Entity, Ros2Peer, ros_node_session, router_session
 from rosbags.typesys import Stores, get_typestore
 from skynav.estimates import Degraded, MapEdge, MapNode, NavEstimate, StatusReport
 from skynav.outputs import ros2_graph as graph
@@ -27,9 +28,7 @@ from skynav.outputs import ros2_messages as msgs
 from skynav.outputs.ros2_output import TOPICS, Ros2Output, Ros2Settings
 from skynav.outputs.zenoh_output import ZenohOutput
 from skynav.outputs.zenoh_session import ZenohSessionConfig
-
-from tests.ros2_testkit import Entity, Ros2Peer, ros_node_session, router_session
-from tests.zenoh_testkit import free_port, vehicle_id, wait_until
+from zenoh_testkit import free_port, vehicle_id, wait_until
 
 ODOMETRY_HASH = "RIHS01_3cc97dc7fb7502f8714462c526d369e35b603cfc34d946e3f2eda2766dfec6e0"
 STRING_HASH = "RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18"
