@@ -1,8 +1,8 @@
 """The ``skynav`` command line.
 
-    skynav run [--config FILE] [--simulate [--duration S] [--out DIR]]   the daemon
+    skynav run [--config FILE] [--simulate [--duration S] [--out DIR]] [--record FILE.mcap]
     skynav replay DATASET --out DIR [--mode absolute|baseline] [--config FILE] [--seed N]
-        [--template KIND] [--vary-speed SEED] [--no-seqslam]
+        [--template KIND] [--vary-speed SEED] [--no-seqslam] [--mcap]
     skynav eval DIR [DIR ...] [--out DIR]
     skynav config check FILE | skynav config show [--config FILE]
 
@@ -103,8 +103,21 @@ def _check_parts(cfg: config_mod.Config, simulated: bool) -> None:
     registry.check(cfg, simulated=simulated)
 
 
+def _with_record(cfg: config_mod.Config, path: str | None) -> config_mod.Config:
+    """``--record FILE.mcap``: the configuration with ``[record] path`` set to it."""
+    if not path:
+        return cfg
+    if not path.endswith(".mcap"):
+        raise ConfigError(f"--record {path}: the recording is an MCAP file (FILE.mcap)")
+    data = {s: dict(v) for s, v in cfg.sections.items()}
+    data["record"]["path"] = str(Path(path).resolve())
+    data["model"] = {f: getattr(cfg.model, f) for f in cfg.model.__dataclass_fields__}
+    return config_mod.from_dict(data, cfg.source)
+
+
 def cmd_run(args: argparse.Namespace) -> int:
-    cfg = _load_config(args.config, warn_defaults=not args.simulate)
+    cfg = _with_record(_load_config(args.config, warn_defaults=not args.simulate),
+                       getattr(args, "record", None))
     log = logging.getLogger("skynav")
     if not args.simulate:
         state_dir = cfg.vehicle.state_dir
@@ -224,7 +237,30 @@ def cmd_replay(args: argparse.Namespace) -> int:
         return exit_codes.UNUSABLE_INSTALL
     from .replay.cli import replay
 
-    return replay(args)
+    code = replay(args)
+    if code == 0 and getattr(args, "mcap", False):
+        return _replay_mcap(Path(args.out))
+    return code
+
+
+def _replay_mcap(out: Path) -> int:
+    """``--mcap``: OUT/replay.mcap from the image replay's outputs; one error line otherwise."""
+    log = logging.getLogger("skynav")
+    if not (out / "frames.csv").is_file():
+        log.error("--mcap: %s has no frames.csv (only image replays make a recording)", out)
+        return 2
+    try:
+        from .replay.mcap_export import write_replay_mcap
+    except ImportError as exc:
+        log.error('--mcap needs the ros2 extra: pip install "skynav[ros2]" (%s)', exc)
+        return exit_codes.UNUSABLE_INSTALL
+    try:
+        path = write_replay_mcap(out)
+    except (OSError, ValueError) as exc:
+        log.error("--mcap: cannot write %s: %s", out / "replay.mcap", exc)
+        return 2
+    print(f"recording: {path}")
+    return 0
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
@@ -261,6 +297,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=int, default=None,
                    help="--simulate: world and noise seed (default: simulation.seed)")
     r.add_argument("--status-line", action="store_true", help="print the status line every second")
+    r.add_argument("--record", metavar="FILE.mcap", default=None,
+                   help="record the run's ROS 2 messages and camera images to this MCAP file "
+                        "(needs skynav[ros2]; docs/ros2.md)")
     r.set_defaults(func=cmd_run)
 
     c = sub.add_parser("config", help="check or show the configuration")
@@ -282,6 +321,9 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--vary-speed", type=int, default=None, metavar="SEED",
                     help="replace the second session by its 0.6-1.6x speed variant")
     rp.add_argument("--no-seqslam", action="store_true", help="skip the SeqSLAM reference")
+    rp.add_argument("--mcap", action="store_true",
+                    help="also write OUT/replay.mcap: the estimates, truth and map as ROS 2 "
+                         "messages (needs skynav[ros2]; docs/ros2.md)")
     rp.set_defaults(func=cmd_replay)
 
     w = sub.add_parser("warmup", help="compile the navigation core into the cache (install step)")

@@ -445,6 +445,12 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "distro": Key("jazzy", Choice(("jazzy", "kilted")),
                       "message definitions and type hashes of this ROS 2 distribution"),
     },
+    "record": {
+        "path": Key("", _opt_str, 'MCAP file the run is recorded to ("": none; skynav run '
+                    "--record FILE.mcap sets it; docs/ros2.md)"),
+        "image_rate_hz": Key(1.0, _real(0, 30), "camera images recorded per second (JPEG; 0 = "
+                             "none)"),
+    },
     "publisher": {
         "rate_hz": Key(50.0, _real(1, 400), "fixed output rate (Hz)"),
         "fine_wait": Key("hybrid", Choice(FINE_WAITS),
