@@ -442,7 +442,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "body_frame": Key("base_link", _ros2_name("frame id"), "the vehicle's body frame (FLU)"),
         "publish_tf": Key(True, Flag(), "publish world_frame -> body_frame on /tf (off when "
                           "robot_localization owns the tree)"),
-        "distro": Key("jazzy", Choice(("jazzy", "kilted")),
+        "distro": Key("jazzy", Choice(("humble", "jazzy", "kilted")),
                       "message definitions and type hashes of this ROS 2 distribution"),
     },
     "record": {

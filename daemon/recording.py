@@ -68,6 +68,9 @@ class McapRecording:
     def __init__(self, path: str | Path, messages: Ros2Messages | None = None) -> None:
         self.path = Path(path)
         self.messages = messages or Ros2Messages()
+        if self.messages.distro == "humble":  # rosbag2's schemas carry hashes from Jazzy on
+            self.messages = Ros2Messages("jazzy", self.messages.frames,
+                                         self.messages.hardware_id)
         try:
             self._file = self.path.open("wb")
         except OSError as exc:

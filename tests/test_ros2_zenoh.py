@@ -346,3 +346,36 @@ def test_zenoh_ext_is_available_for_transient_local() -> None:
     import zenoh.ext
 
     assert hasattr(zenoh.ext, "declare_advanced_publisher"), zenoh
+
+
+def test_humble_keys_carry_no_type_hash() -> None:
+    ros = Ros2Output(Ros2Settings(distro="humble"))
+    assert ros.key("odom") == "0/skynav/odom/nav_msgs::msg::dds_::Odometry_/TypeHashNotSupported"
+
+
+def test_a_peer_with_a_loopback_listener_is_reached_as_rmw_zenoh_nodes_are() -> None:
+    """The other way to join rmw_zenohd: a peer that connects to the router and listens on the
+    loopback, so the ROS nodes (told of it by gossip) connect to it directly."""
+    port = free_port()
+    router = router_session(port)
+    zenoh_out = ZenohOutput(vehicle_id(), ZenohSessionConfig(
+        mode="peer", connect=(f"tcp/127.0.0.1:{port}",), listen=(f"tcp/127.0.0.1:{free_port()}",)))
+    zenoh_out.open()
+    ros = Ros2Output(Ros2Settings(domain_id=DOMAIN + 3))
+    ros.open(zenoh_out.session)
+    peer = Ros2Peer(ros_node_session(port), domain_id=DOMAIN + 3)
+    try:
+        for entity in peer.wait_graph(lambda es: sum(e.kind == "MP" for e in es) >= len(TOPICS)):
+            if entity.kind == "MP" and entity.topic == "/skynav/odom":
+                peer.subscribe(entity)
+        time.sleep(1.0)
+        for i in range(3):
+            ros.publish_estimate(estimate(i))
+        assert wait_until(lambda: len(peer.messages("/skynav/odom")) == 3, 5.0)
+        assert peer.errors == []
+    finally:
+        peer.close()
+        ros.close()
+        peer.session.close()
+        zenoh_out.close()
+        router.close()

@@ -13,7 +13,8 @@ anyway gives it no weight. An invalid heading or position is not sent as a measu
 output skips the message (see :class:`~skynav.outputs.ros2_output.Ros2Output`).
 
 The message classes, CDR and RIHS01 type hashes are rosbags' (``rosbags.typesys``), for the
-distribution chosen (Jazzy and Kilted have the same definitions and hashes for these types).
+distribution chosen (Jazzy and Kilted have the same definitions and hashes for these types;
+Humble's keys carry no hash).
 """
 
 from __future__ import annotations
@@ -39,7 +40,10 @@ MESSAGE_TYPES = (ODOMETRY, IMU, POSE, DIAGNOSTICS, MARKERS, TF)
 
 # Variance (rad^2 or m^2) of what is not measured: large enough to carry no weight in a filter.
 UNKNOWN_VARIANCE = 1e6
-DISTRIBUTIONS = {"jazzy": Stores.ROS2_JAZZY, "kilted": Stores.ROS2_KILTED}
+DISTRIBUTIONS = {"humble": Stores.ROS2_HUMBLE, "jazzy": Stores.ROS2_JAZZY,
+                 "kilted": Stores.ROS2_KILTED}
+# Humble has no type hashes: rmw_zenoh's Humble release writes this in their place.
+NO_TYPE_HASH = "TypeHashNotSupported"
 
 _NUMPY = {"bool": np.bool_, "byte": np.uint8, "char": np.uint8, "octet": np.uint8,
           "int8": np.int8, "uint8": np.uint8, "int16": np.int16, "uint16": np.uint16,
@@ -93,7 +97,10 @@ class Ros2Messages:
     # ----------------------------------------------------------------------------- typestore
 
     def type_hash(self, typename: str) -> str:
-        """The RIHS01 hash of ``typename`` (REP 2016), as rmw_zenoh puts it in keys."""
+        """The RIHS01 hash of ``typename`` (REP 2016), as rmw_zenoh puts it in keys (on Humble,
+        which has none, :data:`NO_TYPE_HASH`)."""
+        if self.distro == "humble":
+            return NO_TYPE_HASH
         return self.store.hash_rihs01(typename)
 
     def serialize(self, message: Any, typename: str) -> bytes:
