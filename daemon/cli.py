@@ -1,6 +1,7 @@
 """The ``skynav`` command line.
 
     skynav run [--config FILE] [--simulate [--duration S] [--out DIR]] [--record FILE.mcap]
+        [--view]
     skynav replay DATASET --out DIR [--mode absolute|baseline] [--config FILE] [--seed N]
         [--template KIND] [--vary-speed SEED] [--no-seqslam] [--mcap]
     skynav eval DIR [DIR ...] [--out DIR]
@@ -109,8 +110,13 @@ def _with_record(cfg: config_mod.Config, path: str | None) -> config_mod.Config:
         return cfg
     if not path.endswith(".mcap"):
         raise ConfigError(f"--record {path}: the recording is an MCAP file (FILE.mcap)")
+    return _with_section(cfg, "record", path=str(Path(path).resolve()))
+
+
+def _with_section(cfg: config_mod.Config, section: str, **values: object) -> config_mod.Config:
+    """The configuration with ``values`` set in ``section`` (a command-line option's effect)."""
     data = {s: dict(v) for s, v in cfg.sections.items()}
-    data["record"]["path"] = str(Path(path).resolve())
+    data[section].update(values)
     data["model"] = {f: getattr(cfg.model, f) for f in cfg.model.__dataclass_fields__}
     return config_mod.from_dict(data, cfg.source)
 
@@ -118,6 +124,8 @@ def _with_record(cfg: config_mod.Config, path: str | None) -> config_mod.Config:
 def cmd_run(args: argparse.Namespace) -> int:
     cfg = _with_record(_load_config(args.config, warn_defaults=not args.simulate),
                        getattr(args, "record", None))
+    if getattr(args, "view", False):
+        cfg = _with_section(cfg, "view", enabled=True)
     log = logging.getLogger("skynav")
     if not args.simulate:
         state_dir = cfg.vehicle.state_dir
@@ -297,6 +305,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=int, default=None,
                    help="--simulate: world and noise seed (default: simulation.seed)")
     r.add_argument("--status-line", action="store_true", help="print the status line every second")
+    r.add_argument("--view", action="store_true",
+                   help="serve the live view to Foxglove on [view] host:port (default "
+                        "ws://127.0.0.1:8765; needs skynav[view]; docs/ros2.md)")
     r.add_argument("--record", metavar="FILE.mcap", default=None,
                    help="record the run's ROS 2 messages and camera images to this MCAP file "
                         "(needs skynav[ros2]; docs/ros2.md)")

@@ -20,6 +20,7 @@ run by ``skynav config check FILE`` and by ``skynav run`` alike:
 
 from __future__ import annotations
 
+import ipaddress
 import math
 import os
 import tomllib
@@ -285,6 +286,15 @@ class Key:
         return value, self.check(value)
 
 
+def _ip_address(v: Any) -> str | None:
+    accepted = "an IPv4 or IPv6 address, e.g. 127.0.0.1"
+    try:
+        ipaddress.ip_address(v)
+    except (TypeError, ValueError):
+        return accepted
+    return None
+
+
 def _ros2_namespace(v: Any) -> str | None:
     accepted = '"" or an absolute ROS name such as /rover1'
     if not isinstance(v, str):
@@ -450,6 +460,14 @@ SCHEMA: dict[str, dict[str, Key]] = {
                     "--record FILE.mcap sets it; docs/ros2.md)"),
         "image_rate_hz": Key(1.0, _real(0, 30), "camera images recorded per second (JPEG; 0 = "
                              "none)"),
+    },
+    "view": {
+        "enabled": Key(False, Flag(), "serve the live view to Foxglove (skynav run --view turns "
+                       "it on; docs/ros2.md)"),
+        "host": Key("127.0.0.1", _ip_address, "address the view's WebSocket server binds (no "
+                    "authentication: keep it on the loopback, reach it through SSH)"),
+        "port": Key(8765, Int(0, 65535), "the view's WebSocket port (0 = one the OS picks)"),
+        "image_rate_hz": Key(2.0, _real(0, 30), "camera images served per second (0 = none)"),
     },
     "publisher": {
         "rate_hz": Key(50.0, _real(1, 400), "fixed output rate (Hz)"),
