@@ -280,8 +280,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="skynav", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    p = argparse.ArgumentParser(  # the docstring without its reStructuredText quoting
+        prog="skynav", description=(__doc__ or "").replace("``", ""),
+        formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument("--version", action="version", version=f"skynav {__version__}")
     _add_logging_options(p)
@@ -314,17 +315,22 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=cmd_run)
 
     c = sub.add_parser("config", help="check or show the configuration")
-    c.add_argument("action", choices=["check", "show"])
+    c.add_argument("action", choices=["check", "show"],
+                   help="check: validate FILE as the daemon would at start; show: print the "
+                        "effective configuration")
     c.add_argument("file", nargs="?", help="configuration file")
     c.add_argument("--config", dest="file_opt", help=argparse.SUPPRESS)
     c.set_defaults(func=cmd_config)
 
     rp = sub.add_parser("replay", help="replay a recorded dataset through the core")
-    rp.add_argument("dataset")
-    rp.add_argument("--out", required=True)
-    rp.add_argument("--mode", choices=["absolute", "baseline"], default="absolute")
+    rp.add_argument("dataset", help="dataset folder: skylight sessions (session.json), Nordland "
+                    "(summer/, winter/) or a generic recording (frames.csv)")
+    rp.add_argument("--out", required=True, help="folder for the outputs (created if needed)")
+    rp.add_argument("--mode", choices=["absolute", "baseline"], default="absolute",
+                    help="absolute: with the sky compass; baseline: without (default absolute)")
     rp.add_argument("--config", help="TOML with a [model] section")
-    rp.add_argument("--seed", type=int, default=0)
+    rp.add_argument("--seed", type=int, default=0,
+                    help="seed of the emulated compass noise (default 0)")
     rp.add_argument("--skip-bad", action="store_true", help="skip bad rows and count them")
     rp.add_argument("--limit", type=int, default=None, help="first N frames of each season/session")
     rp.add_argument("--template", choices=list(TEMPLATE_KINDS), default=None,
@@ -344,8 +350,9 @@ def build_parser() -> argparse.ArgumentParser:
     w.set_defaults(func=cmd_warmup)
 
     e = sub.add_parser("eval", help="tables and plots from replay outputs")
-    e.add_argument("dirs", nargs="+")
-    e.add_argument("--out", default="skynav-eval")
+    e.add_argument("dirs", nargs="+", help="replay output folders (skynav replay --out)")
+    e.add_argument("--out", default="skynav-eval",
+                   help="folder for the tables and plots (default skynav-eval)")
     e.set_defaults(func=cmd_eval)
 
     from .unit_dropin import add_subcommand as add_unit_dropin
