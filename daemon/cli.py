@@ -239,15 +239,41 @@ def cmd_config(args: argparse.Namespace) -> int:
     return 0
 
 
+def _written(out: Path) -> str:
+    """What ``out`` holds now, for the message after a stop: the files, or that it is empty."""
+    files = sorted(p.name for p in out.iterdir()) if out.is_dir() else []
+    return f"{out} holds {', '.join(files)}" if files else f"nothing was written to {out}"
+
+
+def _drop_if_empty(out: Path, existed: bool) -> None:
+    """Remove the output folder a failed command created and left empty."""
+    if not existed and out.is_dir() and not any(out.iterdir()):
+        out.rmdir()
+
+
 def cmd_replay(args: argparse.Namespace) -> int:
     choose_numba_cache()
-    if not _check_install(logging.getLogger("skynav")):
+    log = logging.getLogger("skynav")
+    if not _check_install(log):
         return exit_codes.UNUSABLE_INSTALL
     from .replay.cli import replay
 
-    code = replay(args)
-    if code == 0 and getattr(args, "mcap", False):
-        return _replay_mcap(Path(args.out))
+    out = Path(args.out)
+    existed = out.exists()
+    code = 2
+    try:
+        code = replay(args)
+        if code == 0 and getattr(args, "mcap", False):
+            code = _replay_mcap(out)
+    except KeyboardInterrupt:
+        log.error("replay interrupted: %s (the outputs are written at the end of a replay)",
+                  _written(out))
+        code = 130
+    except (OSError, UnicodeDecodeError) as exc:  # what the dataset checks did not catch
+        log.error("replay %s: %s", args.dataset, exc)
+    finally:
+        if code != 0:
+            _drop_if_empty(out, existed)
     return code
 
 
@@ -274,8 +300,24 @@ def _replay_mcap(out: Path) -> int:
 def cmd_eval(args: argparse.Namespace) -> int:
     from .replay.report import evaluate
 
-    out = evaluate([Path(d) for d in args.dirs], Path(args.out))
-    print(out)
+    log = logging.getLogger("skynav")
+    missing = [d for d in args.dirs if not Path(d).is_dir()]
+    if missing:
+        log.error("eval: no such replay output folder: %s", ", ".join(missing))
+        return 2
+    out = Path(args.out)
+    existed = out.exists()
+    try:
+        report = evaluate([Path(d) for d in args.dirs], out)
+    except (OSError, ValueError, KeyError) as exc:  # a folder that is not a replay's output
+        log.error("eval: %s", exc)
+        _drop_if_empty(out, existed)
+        return 2
+    except KeyboardInterrupt:
+        log.error("eval interrupted: %s", _written(out))
+        _drop_if_empty(out, existed)
+        return 130
+    print(report)
     return 0
 
 

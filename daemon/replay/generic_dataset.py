@@ -107,19 +107,24 @@ def read_frames_csv(folder: str | Path) -> tuple[Path, list[_Row], list[str]]:
     path = Path(folder) / "frames.csv"
     if not path.is_file():
         raise DatasetError(path, "missing (a generic dataset is a folder with frames.csv)")
-    with path.open(newline="", encoding="utf-8") as fh:
-        reader = csv.DictReader(fh)
-        header = [h.strip() for h in (reader.fieldnames or [])]
-        for col in REQUIRED_COLUMNS:
-            if col not in header:
-                raise DatasetError(path, "missing required column", None, col)
-        if ("gt_x_m" in header) != ("gt_y_m" in header):
-            missing = "gt_y_m" if "gt_x_m" in header else "gt_x_m"
-            raise DatasetError(path, "gt_x_m and gt_y_m go together", None, missing)
-        rows = []
-        for i, rec in enumerate(reader, start=1):
-            clean = {(k or "").strip(): (v if isinstance(v, str) else "") for k, v in rec.items()}
-            rows.append(_Row(i, clean))
+    try:
+        with path.open(newline="", encoding="utf-8") as fh:
+            reader = csv.DictReader(fh)
+            header = [h.strip() for h in (reader.fieldnames or [])]
+            for col in REQUIRED_COLUMNS:
+                if col not in header:
+                    raise DatasetError(path, "missing required column", None, col)
+            if ("gt_x_m" in header) != ("gt_y_m" in header):
+                missing = "gt_y_m" if "gt_x_m" in header else "gt_x_m"
+                raise DatasetError(path, "gt_x_m and gt_y_m go together", None, missing)
+            rows = []
+            for i, rec in enumerate(reader, start=1):
+                clean = {(k or "").strip(): (v if isinstance(v, str) else "")
+                         for k, v in rec.items()}
+                rows.append(_Row(i, clean))
+    except UnicodeDecodeError as exc:  # a binary file where the CSV should be
+        raise DatasetError(path, f"not UTF-8 text (byte {exc.start}: {exc.reason}); frames.csv "
+                                 "is a CSV file") from None
     return path, rows, header
 
 
@@ -192,8 +197,11 @@ def is_generic_dataset(folder: str | Path) -> bool:
     path = Path(folder) / "frames.csv"
     if not path.is_file():
         return False
-    with path.open(newline="", encoding="utf-8") as fh:
-        header = [h.strip() for h in (next(csv.reader(fh), None) or [])]
+    try:
+        with path.open(newline="", encoding="utf-8") as fh:
+            header = [h.strip() for h in (next(csv.reader(fh), None) or [])]
+    except UnicodeDecodeError:
+        raise DatasetError(path, "not UTF-8 text (frames.csv is a CSV file)") from None
     return all(c in header for c in REQUIRED_COLUMNS)
 
 
