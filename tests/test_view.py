@@ -155,3 +155,51 @@ def test_a_port_in_use_is_an_error_not_a_crash(view: FoxgloveView) -> None:
     second = FoxgloveView(port=view.port)
     with pytest.raises(Exception):  # noqa: B017 - foxglove-sdk's own error type
         second.open()
+
+
+@pytest.mark.slow
+def test_the_simulated_daemon_serves_the_view(tmp_path) -> None:
+    """`skynav run --simulate --view`, in process: a protocol client sees the daemon's pose,
+    sky fixes and camera images."""
+    import asyncio
+
+    from skynav import cli, config
+    from skynav.hil.rig import SimRig
+    from skynav.hil.rover_sim import SimConfig
+    from skynav.hil.simulate import simulated_config
+    from skynav.supervisor import Supervisor
+
+    rig = SimRig(SimConfig(seed=4, laps=1, side_m=20.0), tmp_path / "sim")
+    cfg = simulated_config(cli._with_section(config.from_dict({}), "view", enabled=True, port=0),
+                           rig, tmp_path / "sim")
+    sup = Supervisor(cfg, duration_s=12.0, simulator=rig)
+    got: dict[str, list] = {}
+
+    def watch(port: int) -> None:
+        with connect(f"ws://127.0.0.1:{port}", subprotocols=SUBPROTOCOLS, open_timeout=5) as ws:
+            client = Client(ws)
+            client.handshake(topics=8)
+            client.subscribe_all()
+            client.collect(6.0)
+            got.update(client.received)
+
+    async def scenario() -> None:
+        task = asyncio.create_task(sup.run())
+        view = None
+        while view is None and not task.done():
+            await asyncio.sleep(0.1)
+            view = next((c for c in sup.components if c.name == "view"
+                         and c.state.name == "OK"), None)
+        assert view is not None, "the view never started"
+        await asyncio.to_thread(watch, view.view.port)
+        await task
+
+    rig.start()
+    try:
+        asyncio.run(scenario())
+    finally:
+        rig.stop()
+    print(f"\n[view] {({t: len(v) for t, v in got.items()})}")
+    assert len(got["/skynav/heading"]) >= 30  # 10 Hz over the 6 s watched
+    assert got["/skynav/pose"] and got["/skynav/sky_fix"] and got["/skynav/camera"]
+    assert got["/skynav/status"]
