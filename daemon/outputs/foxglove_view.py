@@ -109,7 +109,7 @@ class FoxgloveView:
         self.path = PosesInFrameChannel("/skynav/path", context=ctx)
         self.map = SceneUpdateChannel("/skynav/map", context=ctx)
         self.camera = CompressedImageChannel("/skynav/camera", context=ctx)
-        self.sent = collections.Counter()
+        self.sent: collections.Counter[str] = collections.Counter()
 
     def open(self) -> None:
         """Start the WebSocket server (port 0: one the OS picks; :attr:`port` then tells)."""

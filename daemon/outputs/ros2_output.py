@@ -271,6 +271,7 @@ def _advanced_publisher(session: zenoh.Session, key: str, depth: int,
     """A zenoh-ext advanced publisher with a cache of ``depth`` samples and publisher detection
     (what rmw_zenoh declares for TRANSIENT_LOCAL). Zenoh before 1.1 has none: a plain publisher
     then, and a late subscriber waits for the next map update."""
+    ext: Any
     try:
         import zenoh.ext as ext
     except ImportError:
