@@ -55,7 +55,8 @@ class Ros2Component(Output):
             return
         try:
             self.output.open(session)
-        except RuntimeError as exc:  # Ros2OutputError
+        except Exception as exc:  # noqa: BLE001 - Ros2OutputError, or a binding's surprise:
+            # the daemon runs on without ROS 2, as without any other output
             log.error("ros2: %s; continuing without ROS 2 outputs", exc)
             self._state = DeviceState.UNAVAILABLE
             return

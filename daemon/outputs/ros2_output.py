@@ -193,8 +193,8 @@ class Ros2Output:
         token_key = graph.publisher_token(s.domain_id, self.zid, node_id, entity_id, "",
                                           s.namespace, s.node_name, self.fully_qualified(leaf),
                                           spec.ros_type, type_hash, spec.qos)
-        qos: dict[str, Any] = {"congestion_control": zenoh.CongestionControl.DROP,
-                               "reliability": zenoh.Reliability.RELIABLE}
+        # reliable is Zenoh's default reliability (not passed: older bindings lack the option)
+        qos: dict[str, Any] = {"congestion_control": zenoh.CongestionControl.DROP}
         if spec.fixed_rate:
             qos["express"] = True
         publisher: Any
@@ -283,7 +283,9 @@ def _advanced_publisher(session: zenoh.Session, key: str, depth: int,
         return session.declare_publisher(key, **qos)
     # Reliable + transient local: rmw_zenoh adds sample-miss detection with a sporadic heartbeat
     # (500 ms), which also sequences the cache by number (no Zenoh timestamping needed).
+    try:
+        miss = ext.MissDetectionConfig(sporadic_heartbeat=_MISS_HEARTBEAT_S)
+    except TypeError:  # a binding without the sporadic heartbeat: the periodic one
+        miss = ext.MissDetectionConfig(heartbeat=_MISS_HEARTBEAT_S)
     return declare(session, key, cache=ext.CacheConfig(max_samples=depth),
-                   sample_miss_detection=ext.MissDetectionConfig(
-                       sporadic_heartbeat=_MISS_HEARTBEAT_S),
-                   publisher_detection=True, **qos)
+                   sample_miss_detection=miss, publisher_detection=True, **qos)
