@@ -53,6 +53,15 @@ def ros_node_session(port: int) -> zenoh.Session:
     return zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
 
 
+def has_advanced_pubsub() -> bool:
+    """Whether this Zenoh binding has zenoh-ext's advanced publisher and subscriber."""
+    try:
+        import zenoh.ext
+    except ImportError:
+        return False
+    return hasattr(zenoh.ext, "declare_advanced_subscriber")
+
+
 def demangle(chunk: str) -> str:
     return "" if chunk == "%" else chunk.replace("%", "/")
 
@@ -156,7 +165,7 @@ class Ros2Peer:
             with self._lock:
                 self.received.setdefault(entity.topic, []).append(item)
 
-        if entity.transient_local:
+        if entity.transient_local and has_advanced_pubsub():
             import zenoh.ext
 
             sub = zenoh.ext.declare_advanced_subscriber(

@@ -20,7 +20,13 @@ import time
 
 import numpy as np
 import pytest
-from ros2_testkit import Entity, Ros2Peer, ros_node_session, router_session
+from ros2_testkit import (
+    Entity,
+    Ros2Peer,
+    has_advanced_pubsub,
+    ros_node_session,
+    router_session,
+)
 from rosbags.typesys import Stores, get_typestore
 from skynav.estimates import Degraded, MapEdge, MapNode, NavEstimate, StatusReport
 from skynav.outputs import ros2_graph as graph
@@ -270,6 +276,8 @@ def test_diagnostics(ros_graph) -> None:
     assert values["core_steps"] == "42"
 
 
+@pytest.mark.skipif(not has_advanced_pubsub(),
+                    reason="this Zenoh binding has no advanced pub/sub: no transient local")
 def test_map_markers_reach_a_late_subscriber(ros_graph) -> None:
     ros, peer, _ = ros_graph
     received = peer.messages(ros.fully_qualified("map"))
@@ -342,10 +350,32 @@ def test_entity_parser_reads_the_design_document_example() -> None:
         "/chatter", "std_msgs/msg/String", "talker", False)
 
 
-def test_zenoh_ext_is_available_for_transient_local() -> None:
-    import zenoh.ext
+def test_without_advanced_pubsub_the_map_is_still_published(monkeypatch, caplog) -> None:
+    """A binding without zenoh-ext's advanced publisher: a plain publisher and a warning."""
+    import builtins
 
-    assert hasattr(zenoh.ext, "declare_advanced_publisher"), zenoh
+    real_import = builtins.__import__
+
+    def no_ext(name, *args, **kwargs):
+        if name == "zenoh.ext":
+            raise ImportError("no zenoh.ext")
+        return real_import(name, *args, **kwargs)
+
+    port = free_port()
+    zenoh_out = ZenohOutput(vehicle_id(), ZenohSessionConfig(listen=(f"tcp/127.0.0.1:{port}",)))
+    zenoh_out.open()
+    monkeypatch.setattr(builtins, "__import__", no_ext)
+    ros = Ros2Output(Ros2Settings(domain_id=DOMAIN + 4))
+    try:
+        ros.open(zenoh_out.session)
+        monkeypatch.setattr(builtins, "__import__", real_import)
+        assert "not transient-local" in caplog.text
+        ros.publish_map(NODES, EDGES)
+        assert ros.stats()["map_published"] == 1
+    finally:
+        monkeypatch.setattr(builtins, "__import__", real_import)
+        ros.close()
+        zenoh_out.close()
 
 
 def test_humble_keys_carry_no_type_hash() -> None:
