@@ -1,8 +1,9 @@
 """The ``skynav`` command line.
 
-    skynav run [--config FILE] [--simulate [--duration S] [--out DIR]]   the daemon
+    skynav run [--config FILE] [--simulate [--duration S] [--out DIR]] [--record FILE.mcap]
+        [--view]
     skynav replay DATASET --out DIR [--mode absolute|baseline] [--config FILE] [--seed N]
-        [--template KIND] [--vary-speed SEED] [--no-seqslam] [--case CASE]
+        [--template KIND] [--vary-speed SEED] [--no-seqslam] [--mcap] [--case CASE]
         [--odometer rover|ideal] [--compass e1|gaussian]
     skynav eval DIR [DIR ...] [--out DIR]
     skynav config check FILE | skynav config show [--config FILE]
@@ -104,8 +105,28 @@ def _check_parts(cfg: config_mod.Config, simulated: bool) -> None:
     registry.check(cfg, simulated=simulated)
 
 
+def _with_record(cfg: config_mod.Config, path: str | None) -> config_mod.Config:
+    """``--record FILE.mcap``: the configuration with ``[record] path`` set to it."""
+    if not path:
+        return cfg
+    if not path.endswith(".mcap"):
+        raise ConfigError(f"--record {path}: the recording is an MCAP file (FILE.mcap)")
+    return _with_section(cfg, "record", path=str(Path(path).resolve()))
+
+
+def _with_section(cfg: config_mod.Config, section: str, **values: object) -> config_mod.Config:
+    """The configuration with ``values`` set in ``section`` (a command-line option's effect)."""
+    data = {s: dict(v) for s, v in cfg.sections.items()}
+    data[section].update(values)
+    data["model"] = {f: getattr(cfg.model, f) for f in cfg.model.__dataclass_fields__}
+    return config_mod.from_dict(data, cfg.source)
+
+
 def cmd_run(args: argparse.Namespace) -> int:
-    cfg = _load_config(args.config, warn_defaults=not args.simulate)
+    cfg = _with_record(_load_config(args.config, warn_defaults=not args.simulate),
+                       getattr(args, "record", None))
+    if getattr(args, "view", False):
+        cfg = _with_section(cfg, "view", enabled=True)
     log = logging.getLogger("skynav")
     if not args.simulate:
         state_dir = cfg.vehicle.state_dir
@@ -219,26 +240,92 @@ def cmd_config(args: argparse.Namespace) -> int:
     return 0
 
 
+def _written(out: Path) -> str:
+    """What ``out`` holds now, for the message after a stop: the files, or that it is empty."""
+    files = sorted(p.name for p in out.iterdir()) if out.is_dir() else []
+    return f"{out} holds {', '.join(files)}" if files else f"nothing was written to {out}"
+
+
+def _drop_if_empty(out: Path, existed: bool) -> None:
+    """Remove the output folder a failed command created and left empty."""
+    if not existed and out.is_dir() and not any(out.iterdir()):
+        out.rmdir()
+
+
 def cmd_replay(args: argparse.Namespace) -> int:
     choose_numba_cache()
-    if not _check_install(logging.getLogger("skynav")):
+    log = logging.getLogger("skynav")
+    if not _check_install(log):
         return exit_codes.UNUSABLE_INSTALL
     from .replay.cli import replay
 
-    return replay(args)
+    out = Path(args.out)
+    existed = out.exists()
+    code = 2
+    try:
+        code = replay(args)
+        if code == 0 and getattr(args, "mcap", False):
+            code = _replay_mcap(out)
+    except KeyboardInterrupt:
+        log.error("replay interrupted: %s (the outputs are written at the end of a replay)",
+                  _written(out))
+        code = 130
+    except (OSError, UnicodeDecodeError) as exc:  # what the dataset checks did not catch
+        log.error("replay %s: %s", args.dataset, exc)
+    finally:
+        if code != 0:
+            _drop_if_empty(out, existed)
+    return code
+
+
+def _replay_mcap(out: Path) -> int:
+    """``--mcap``: OUT/replay.mcap from the image replay's outputs; one error line otherwise."""
+    log = logging.getLogger("skynav")
+    if not (out / "frames.csv").is_file():
+        log.error("--mcap: %s has no frames.csv (only image replays make a recording)", out)
+        return 2
+    try:
+        from .replay.mcap_export import write_replay_mcap
+    except ImportError as exc:
+        log.error('--mcap needs the ros2 extra: pip install "skynav[ros2]" (%s)', exc)
+        return exit_codes.UNUSABLE_INSTALL
+    try:
+        path = write_replay_mcap(out)
+    except (OSError, ValueError) as exc:
+        log.error("--mcap: cannot write %s: %s", out / "replay.mcap", exc)
+        return 2
+    print(f"recording: {path}")
+    return 0
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
     from .replay.report import evaluate
 
-    out = evaluate([Path(d) for d in args.dirs], Path(args.out))
-    print(out)
+    log = logging.getLogger("skynav")
+    missing = [d for d in args.dirs if not Path(d).is_dir()]
+    if missing:
+        log.error("eval: no such replay output folder: %s", ", ".join(missing))
+        return 2
+    out = Path(args.out)
+    existed = out.exists()
+    try:
+        report = evaluate([Path(d) for d in args.dirs], out)
+    except (OSError, ValueError, KeyError) as exc:  # a folder that is not a replay's output
+        log.error("eval: %s", exc)
+        _drop_if_empty(out, existed)
+        return 2
+    except KeyboardInterrupt:
+        log.error("eval interrupted: %s", _written(out))
+        _drop_if_empty(out, existed)
+        return 130
+    print(report)
     return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="skynav", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    p = argparse.ArgumentParser(  # the docstring without its reStructuredText quoting
+        prog="skynav", description=(__doc__ or "").replace("``", ""),
+        formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument("--version", action="version", version=f"skynav {__version__}")
     _add_logging_options(p)
@@ -262,10 +349,18 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=int, default=None,
                    help="--simulate: world and noise seed (default: simulation.seed)")
     r.add_argument("--status-line", action="store_true", help="print the status line every second")
+    r.add_argument("--view", action="store_true",
+                   help="serve the live view to Foxglove on [view] host:port (default "
+                        "ws://127.0.0.1:8765; needs skynav[view]; docs/ros2.md)")
+    r.add_argument("--record", metavar="FILE.mcap", default=None,
+                   help="record the run's ROS 2 messages and camera images to this MCAP file "
+                        "(needs skynav[ros2]; docs/ros2.md)")
     r.set_defaults(func=cmd_run)
 
     c = sub.add_parser("config", help="check or show the configuration")
-    c.add_argument("action", choices=["check", "show"])
+    c.add_argument("action", choices=["check", "show"],
+                   help="check: validate FILE as the daemon would at start; show: print the "
+                        "effective configuration")
     c.add_argument("file", nargs="?", help="configuration file")
     c.add_argument("--config", dest="file_opt", help=argparse.SUPPRESS)
     c.set_defaults(func=cmd_config)
@@ -273,11 +368,14 @@ def build_parser() -> argparse.ArgumentParser:
     from .replay.cases import add_case_arguments  # argparse only: imports no numba
 
     rp = sub.add_parser("replay", help="replay a recorded dataset through the core")
-    rp.add_argument("dataset")
-    rp.add_argument("--out", required=True)
-    rp.add_argument("--mode", choices=["absolute", "baseline"], default="absolute")
+    rp.add_argument("dataset", help="dataset folder: skylight sessions (session.json), Nordland "
+                    "(summer/, winter/) or a generic recording (frames.csv)")
+    rp.add_argument("--out", required=True, help="folder for the outputs (created if needed)")
+    rp.add_argument("--mode", choices=["absolute", "baseline"], default="absolute",
+                    help="absolute: with the sky compass; baseline: without (default absolute)")
     rp.add_argument("--config", help="TOML with a [model] section")
-    rp.add_argument("--seed", type=int, default=0)
+    rp.add_argument("--seed", type=int, default=0,
+                    help="seed of the modelled sensors' noise (default 0)")
     rp.add_argument("--skip-bad", action="store_true", help="skip bad rows and count them")
     rp.add_argument("--limit", type=int, default=None, help="first N frames of each season/session")
     rp.add_argument("--template", choices=list(TEMPLATE_KINDS), default=None,
@@ -285,6 +383,9 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--vary-speed", type=int, default=None, metavar="SEED",
                     help="replace the second session by its 0.6-1.6x speed variant")
     rp.add_argument("--no-seqslam", action="store_true", help="skip the SeqSLAM reference")
+    rp.add_argument("--mcap", action="store_true",
+                    help="also write OUT/replay.mcap: the estimates, truth and map as ROS 2 "
+                         "messages (needs skynav[ros2]; docs/ros2.md)")
     add_case_arguments(rp)
     rp.set_defaults(func=cmd_replay)
 
@@ -295,8 +396,9 @@ def build_parser() -> argparse.ArgumentParser:
     w.set_defaults(func=cmd_warmup)
 
     e = sub.add_parser("eval", help="tables and plots from replay outputs")
-    e.add_argument("dirs", nargs="+")
-    e.add_argument("--out", default="skynav-eval")
+    e.add_argument("dirs", nargs="+", help="replay output folders (skynav replay --out)")
+    e.add_argument("--out", default="skynav-eval",
+                   help="folder for the tables and plots (default skynav-eval)")
     e.set_defaults(func=cmd_eval)
 
     from .unit_dropin import add_subcommand as add_unit_dropin
