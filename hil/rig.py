@@ -167,7 +167,9 @@ class SimRig:
             0.0,
             0.0,
             tr.yaw_rate_rps * k,
-            tr.speed_mps * k,
+            # the rover's speed sensor (the wheel odometer of SimConfig.odometer), not the truth:
+            # the daemon takes its speed from here (the GNSS ground speed of GPS_RAW_INT)
+            tr.odometer_mps * k,
             tr.heading_rad,
         )
 

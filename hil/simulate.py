@@ -24,7 +24,7 @@ from skynav.supervisor import Supervisor
 from skynav.topics import CoreStep
 
 from .rig import SimRig
-from .rover_sim import SimConfig
+from .rover_sim import RoverSim, SimConfig, network_config
 
 log = logging.getLogger("skynav.simulate")
 
@@ -75,23 +75,38 @@ class StepLog:
             self.relocalizations.append((t_mono, out.node_id, out.x_m, out.y_m))
 
 
-# A square route whose lap (48 m at 1.5 m/s) takes 32 s: the default 60 s run drives most places of
-# the first lap a second time, so the summary shows loop closures.
-ROUTE_SIDE_M = 12.0
+# The route: the street network of hil/road_network.py (a 3 x 3 grid of 8 m blocks). Its first
+# leg, a figure-8 of 59 m, takes 39 s at 1.5 m/s: the default 60 s run drives the figure-8's
+# first half a second time (loop closures, at the centre junction too).
+# A loop closure or relocalization to a node made farther than this from where the rover truly
+# is counts as false (m): beyond the node spacing and the dead-reckoning error of a short run.
+FALSE_LOOP_RADIUS_M = 3.0
+# A loop closure within this distance of a junction of the network is a junction closure (m).
+JUNCTION_RADIUS_M = 3.0
+# Sessions of a multi-session run, in order: each is a time of day and a season (rover_sim).
+SESSION_ORDER = ("morning", "noon", "evening")
+# Wall seconds a session's daemon takes to start (kernels cached) before the first frame.
+SESSION_START_UP_S = 8.0
 
 
-async def run_simulated(
-    base: Config, work_dir: Path, duration_s: float, seed: int, on_status=None
-) -> dict[str, Any]:
-    work_dir.mkdir(parents=True, exist_ok=True)
+def _fresh_map(work_dir: Path) -> None:
     map_file = work_dir / "map.sqlite"
-    if map_file.exists():  # a simulated run starts a fresh map each time
-        for suffix in ("", "-wal", "-shm"):
-            Path(str(map_file) + suffix).unlink(missing_ok=True)
-    sim_cfg = SimConfig(seed=seed, side_m=ROUTE_SIDE_M)
-    lap_s = 4 * ROUTE_SIDE_M / sim_cfg.speed_mps
-    sim_cfg.laps = max(1, math.ceil(duration_s * 1.5 / lap_s))
-    rig = SimRig(sim_cfg, work_dir, speed_factor=base.simulation.speed_factor)
+    for suffix in ("", "-wal", "-shm"):
+        Path(str(map_file) + suffix).unlink(missing_ok=True)
+
+
+def route_config(seed: int, duration_s: float, session: str = "noon",
+                 speed_factor: float = 1.0) -> SimConfig:
+    """The simulated run's route: the street network in a session's light, with enough tours
+    for ``duration_s`` wall seconds (and a margin for the start-up)."""
+    cfg = network_config(seed, session)
+    tour_s = RoverSim(cfg).duration_s
+    cfg.laps = max(1, math.ceil(duration_s * speed_factor * 1.5 / tour_s))
+    return cfg
+
+
+async def _run_session(base: Config, rig: SimRig, work_dir: Path, duration_s: float,
+                       on_status=None) -> tuple[Supervisor, StepLog, int]:
     cfg = simulated_config(base, rig, work_dir)
     steps = StepLog()
     rig.start()
@@ -101,9 +116,77 @@ async def run_simulated(
         exit_code = await sup.run()
     finally:
         rig.stop()
+    return sup, steps, exit_code
+
+
+async def run_simulated(
+    base: Config, work_dir: Path, duration_s: float, seed: int, on_status=None,
+    sessions: int = 1,
+) -> dict[str, Any]:
+    """The simulated run: one session on a fresh map, or ``sessions`` (2 or 3) sessions that
+    build one map (:func:`run_sessions`). Writes ``summary.json`` and ``map.png``."""
+    work_dir.mkdir(parents=True, exist_ok=True)
+    _fresh_map(work_dir)  # a simulated run starts a fresh map each time
+    if sessions > 1:
+        return await run_sessions(base, work_dir, duration_s, seed, SESSION_ORDER[:sessions],
+                                  on_status=on_status)
+    sim_cfg = route_config(seed, duration_s, speed_factor=base.simulation.speed_factor)
+    rig = SimRig(sim_cfg, work_dir, speed_factor=base.simulation.speed_factor)
+    sup, steps, exit_code = await _run_session(base, rig, work_dir, duration_s, on_status)
     summary = score(rig, sup, steps)
     summary["exit_code"] = exit_code
     summary["map_png"] = str(plot_run(rig, sup, steps, work_dir / "map.png"))
+    (work_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+async def run_sessions(
+    base: Config, work_dir: Path, duration_s: float, seed: int,
+    sessions: tuple[str, ...] = SESSION_ORDER, on_status=None,
+) -> dict[str, Any]:
+    """Several sessions build one map. The first (``sessions[0]``, a time of day and a season:
+    ``SESSION_ORDER``) maps a whole tour of the network on a fresh map, so every later place is
+    in it; session k restarts the daemon on the stored map with the rover kidnapped to k /
+    len(sessions) of the way round the tour (the daemon is told nothing) and drives
+    ``duration_s`` wall seconds in its own light. The summary has the first session's figures
+    (as a single run's) and ``sessions``: per session relocalized after (m driven), nodes added
+    per km and its ratio to the first session's, loop closures, false loops. Node truth carries
+    over from session to session, so a relocalization to an earlier session's node is judged
+    against where that node was really made."""
+    speed = base.simulation.speed_factor
+    node_truth: dict[int, tuple[float, float]] = {}
+    per_session: list[dict[str, Any]] = []
+    first: dict[str, Any] = {}
+    origin = (0.0, 0.0)
+    codes: list[int] = []
+    for k, name in enumerate(sessions):
+        sim_cfg = network_config(seed, name, laps=3)
+        tour_s = RoverSim(sim_cfg).lap_length_m / sim_cfg.speed_mps
+        # the first session: one tour and the start-up (the rig's clock runs from before it)
+        wall_s = tour_s / speed + SESSION_START_UP_S if k == 0 else duration_s
+        rig = SimRig(sim_cfg, work_dir / f"rig-{name}", speed_factor=speed,
+                     time_offset_s=tour_s * k / len(sessions))
+        sup, steps, code = await _run_session(base, rig, work_dir, wall_s, on_status)
+        codes.append(code)
+        if k == 0 and not math.isnan(steps.first_frame_t):
+            t0 = rig.truth_at_mono(steps.first_frame_t)
+            origin = (t0.x_m, t0.y_m)  # the map's origin in the world
+        node_truth.update(node_truth_of(rig, steps))
+        s = {"session": name, "exit_code": code,
+             **session_figures(rig, sup, steps, node_truth, origin, fresh_map=k == 0)}
+        _, errs, _ = heading_errors(rig, _time_base(sup))
+        s["heading_error_deg_p95"] = float(np.percentile(errs, 95)) if errs.size else math.nan
+        if k == 0:
+            first = score(rig, sup, steps)
+            first["map_png"] = str(plot_run(rig, sup, steps, work_dir / "map.png"))
+        per_session.append(s)
+    base_rate = per_session[0]["nodes_per_km"]
+    for s in per_session:
+        s["nodes_per_km_vs_first"] = s["nodes_per_km"] / base_rate if base_rate > 0 else math.nan
+    summary = dict(first)
+    summary["exit_code"] = next((c for c in codes if c != 0), 0)
+    summary["sessions"] = per_session
+    summary["false_loops_all_sessions"] = sum(s["false_loops"] for s in per_session)
     (work_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
 
@@ -142,7 +225,8 @@ def score(rig: SimRig, sup: Supervisor, steps: StepLog) -> dict[str, Any]:
     span = (odo[-1].t_mono - odo[0].t_mono) if len(odo) > 1 else 0.0
     err_m, unscored = node_errors(rig, sup, steps)
     e = errs if errs.size else np.array([math.nan])
-    n_km = max(sum(np.hypot(*np.diff(np.array(truth_path(rig, steps)), axis=0).T)) / 1000.0, 1e-9)
+    n_km = max(driven_m(rig, steps) / 1000.0, 1e-9)
+    events = judge_events(rig, steps, node_truth_of(rig, steps))
     return {
         "odometry_messages": len(odo),
         "odometry_rate_hz": (len(odo) - 1) / span if span > 0 else 0.0,
@@ -165,10 +249,88 @@ def score(rig: SimRig, sup: Supervisor, steps: StepLog) -> dict[str, Any]:
         "nodes_per_km": sup.core.nav.map.n_nodes / n_km,
         "loop_closures": len(steps.loop_closures),
         "relocalizations": len(steps.relocalizations),
+        **events,
+        "route": rig.cfg.route,
+        "odometer_scale_error": rig.cfg.odometer.scale_error if rig.cfg.odometer else 0.0,
         "core_steps": sup.core.steps,
         "core_step_ms_median": float(np.median(sup.core.step_ms)) if sup.core.step_ms else math.nan,
         "dropped_frames": sup.core.dropped_frames,
         "degraded_at_end": sup.degraded.describe(),
+    }
+
+
+def driven_m(rig: SimRig, steps: StepLog, until_mono: float = math.inf) -> float:
+    """True distance driven (m) from the first frame to the last (or to ``until_mono``)."""
+    if math.isnan(steps.first_frame_t):
+        return 0.0
+    t1 = min(steps.last_frame_t, until_mono)
+    ts = np.linspace(steps.first_frame_t, t1, max(int((t1 - steps.first_frame_t) * 20), 2))
+    xy = np.array([(tr.x_m, tr.y_m) for tr in (rig.truth_at_mono(t) for t in ts)])
+    return float(np.sum(np.hypot(*np.diff(xy, axis=0).T)))
+
+
+def node_truth_of(rig: SimRig, steps: StepLog) -> dict[int, tuple[float, float]]:
+    """Where (world x, y metres) the rover truly was when it made each node of this run."""
+    out = {}
+    for node, t in steps.node_created_t.items():
+        tr = rig.truth_at_mono(t)
+        out[node] = (tr.x_m, tr.y_m)
+    return out
+
+
+def judge_events(rig: SimRig, steps: StepLog,
+                 node_truth: dict[int, tuple[float, float]]) -> dict[str, int]:
+    """Loop closures and relocalizations against the truth: false where the recognised node was
+    made more than ``FALSE_LOOP_RADIUS_M`` from where the rover truly was (a node without a
+    recorded truth counts as unjudged); loop closures within ``JUNCTION_RADIUS_M`` of a junction of
+    the road network count as junction closures."""
+    junctions = list(rig.sim.network.junctions.values()) if rig.sim.network else []
+    out = {"false_loops": 0, "false_loop_closures": 0, "false_relocalizations": 0,
+           "junction_loop_closures": 0, "events_unjudged": 0}
+    for kind, events in (("loop", steps.loop_closures), ("reloc", steps.relocalizations)):
+        for t, node, _, _ in events:
+            tr = rig.truth_at_mono(t)
+            if kind == "loop" and any(math.hypot(tr.x_m - jx, tr.y_m - jy) <= JUNCTION_RADIUS_M
+                                      for jx, jy in junctions):
+                out["junction_loop_closures"] += 1
+            made = node_truth.get(node)
+            if made is None:
+                out["events_unjudged"] += 1
+                continue
+            if math.hypot(tr.x_m - made[0], tr.y_m - made[1]) > FALSE_LOOP_RADIUS_M:
+                out["false_loops"] += 1
+                out["false_loop_closures" if kind == "loop" else "false_relocalizations"] += 1
+    return out
+
+
+def session_figures(rig: SimRig, sup: Supervisor, steps: StepLog,
+                    node_truth: dict[int, tuple[float, float]],
+                    origin: tuple[float, float], fresh_map: bool) -> dict[str, Any]:
+    """One session of a multi-session run: how far it drove before it relocalized on the stored
+    map (m; NaN if it never did, 0 on a ``fresh_map``), the nodes it added per km, its loop
+    closures and false loops, and the error of the nodes it made once relocalized, in the stored
+    map's frame (``origin``: the world position of the map's origin)."""
+    km = max(driven_m(rig, steps) / 1000.0, 1e-9)
+    added = len(steps.node_created_t)
+    if steps.relocalizations:
+        t_reloc = steps.relocalizations[0][0]
+        reloc_m = driven_m(rig, steps, until_mono=t_reloc)
+    else:
+        t_reloc, reloc_m = math.inf, (0.0 if added == sup.core.nav.map.n_nodes else math.nan)
+    pos = sup.core.nav.map.positions()
+    errs = [math.hypot(pos[n][0] - (node_truth[n][0] - origin[0]),
+                       pos[n][1] - (node_truth[n][1] - origin[1]))
+            for n, t in steps.node_created_t.items()
+            if (t > t_reloc or not steps.relocalizations) and n < len(pos)]
+    return {
+        "driven_m": km * 1000.0,
+        "relocalized_after_m": reloc_m,
+        "nodes_added": added,
+        "nodes_per_km": added / km,
+        "loop_closures": len(steps.loop_closures),
+        "relocalizations": len(steps.relocalizations),
+        **judge_events(rig, steps, node_truth),
+        "node_position_error_m_max": float(max(errs)) if errs else math.nan,
     }
 
 
