@@ -20,6 +20,7 @@ Frames: x north, y east (metres); heading clockwise from true north (radians); b
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 
@@ -77,8 +78,6 @@ class _Odometer:
     (the same value for a step whatever order the steps are asked in). Thread-safe."""
 
     def __init__(self, model: OdometerModel, seed: int) -> None:
-        import threading
-
         self.model = model
         self._rng = np.random.default_rng([model.seed, seed])
         self._noise = np.zeros(0)

@@ -9,7 +9,7 @@ coordinate (so translation gives parallax, rotation gives a column shift). Sky a
 below are
 smooth gradients. Written by hand rather than with a 3D engine because it needs nothing but numpy,
 is
-deterministic for a seed and renders a 64 x 32 frame in well under a millisecond.
+deterministic for a seed and renders a 64 x 32 frame in about 3 ms (docs/hil.md, "Cost").
 
 Frames: x north, y east (metres, NED without the vertical); heading psi clockwise from north
 (radians).
