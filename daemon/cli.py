@@ -147,7 +147,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         status = _StatusLine(sys.stderr) if sys.stderr.isatty() or args.status_line else None
         seed = cfg.simulation.seed if args.seed is None else int(args.seed)
         summary = asyncio.run(
-            run_simulated(cfg, out, args.duration, seed, on_status=status)
+            run_simulated(cfg, out, args.duration, seed, on_status=status,
+                          sessions=getattr(args, "sessions", 1))
         )
         if status is not None:
             status.done()
@@ -198,6 +199,11 @@ def _format_summary(s: dict) -> str:
         f"{s['loop_closures']} loop closures, {s['relocalizations']} relocalizations",
         f"  core step median {s['core_step_ms_median']:.2f} ms ({s['core_steps']} steps, "
         f"{s['dropped_frames']} frames dropped)",
+        *(f"  session {x['session']}: relocalized after "
+          f"{x.get('relocalized_after_m') or math.nan:.1f} m, nodes per km "
+          f"{x['nodes_per_km_vs_first']:.2f} of the first session's, "
+          f"{x['loop_closures']} loop closures, {x['false_loops']} false"
+          for x in s.get("sessions", [])),
         f"  node positions vs truth ({s['nodes_scored']} of {s['nodes']} nodes scored): rms "
         f"{s['node_position_error_m_rms']:.2f} m, max {s['node_position_error_m_max']:.2f} m; "
         f"{s['nodes_per_km']:.0f} nodes per km",
@@ -348,6 +354,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default="skynav-sim", help="--simulate: folder for map and summary")
     r.add_argument("--seed", type=int, default=None,
                    help="--simulate: world and noise seed (default: simulation.seed)")
+    r.add_argument("--sessions", type=int, choices=(1, 2, 3), default=1,
+                   help="--simulate: sessions that build one map (morning, noon, evening; the "
+                        "later ones restart on the stored map, kidnapped; default 1)")
     r.add_argument("--status-line", action="store_true", help="print the status line every second")
     r.add_argument("--view", action="store_true",
                    help="serve the live view to Foxglove on [view] host:port (default "

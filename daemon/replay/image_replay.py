@@ -80,7 +80,10 @@ def nordland_params(mode: str = "absolute", template_kind: str = "hog") -> NavPa
     Choices (reasons, and which part of the route they were set on, in docs/replay.md):
 
     * ``camera_fov_deg`` 75: estimated from the data (``NORDLAND_FOV_DEG``);
-      ``offset_window_px`` 3: the FOV estimate is good to about +-10 %;
+      ``offset_window_px`` 5: the FOV estimate is good to about +-10 % (3 px at the image edge),
+      and two sessions' compasses disagree by their biases (E1: session biases 2.3 deg rms, so
+      3.2 deg rms between two sessions, 2.7 px at 0.85 px per degree): the view comparison must
+      find the offset the heading predicts within both;
     * ``template_kind`` "hog" by default (gradient-orientation histograms; the best of the
       descriptors on the tuning part of the route);
     * nodes every 200 m (``node_spacing_m``; the frames are 0-300 m apart); no novelty rule
@@ -95,7 +98,7 @@ def nordland_params(mode: str = "absolute", template_kind: str = "hog") -> NavPa
     """
     return NavParams(
         mode=mode, template_kind=template_kind, template_width=64, template_height=32,
-        patch_size=5, camera_fov_deg=NORDLAND_FOV_DEG, offset_window_px=3,
+        patch_size=5, camera_fov_deg=NORDLAND_FOV_DEG, offset_window_px=5,
         baseline_shift_px=16, vt_threshold=100.0, v_max=50.0, gc_cell_size_m=1000.0,
         gc_match_scale_cells=1.0, view_cell_energy=0.0, hd_height_cell_m=10.0,
         node_spacing_m=200.0, seq_length_m=2000.0, seq_step_m=200.0, place_radius_m=500.0,
