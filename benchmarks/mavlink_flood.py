@@ -11,6 +11,12 @@ floods the link's port for ``--seconds``, in one of these ways:
 * ``peer-unused``: from the autopilot's own socket (a forked child: what a stranger forging the
   autopilot's source address looks like), a valid MAVLink message the daemon does not use;
 * ``peer-attitude``: the same, ATTITUDE from another system id;
+* ``packed``: the same, each datagram packed with ``PACK`` ATTITUDE messages of the autopilot's
+  own ids (every one a message the daemon uses, so the header scan cannot drop it);
+* ``packed-bad-signature``: signing on (daemon and autopilot share a key), the packed ATTITUDE
+  signed with another key;
+* ``packed-replay``: signing on, the packed ATTITUDE one genuine signed packet of the autopilot's,
+  captured and repeated (a replay: its timestamp is not newer than the stream's);
 * ``none``: no flood (the reference, measured in the same run).
 
 Printed for each (nothing is asserted): ODOMETRY rate at the autopilot (Hz), the fraction of
@@ -32,6 +38,7 @@ import multiprocessing as mp
 import os
 import resource
 import socket
+import tempfile
 import time
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -39,7 +46,13 @@ os.environ.setdefault("MAVLINK20", "1")
 TAU = 2.0 * math.pi
 YAW_RATE_RPS = 0.2
 SKY_VAR_RAD2 = math.radians(1.0) ** 2
-MODES = ("none", "foreign", "peer-unused", "peer-attitude")
+MODES = ("none", "foreign", "peer-unused", "peer-attitude", "packed", "packed-bad-signature",
+         "packed-replay")
+SIGNED_MODES = ("packed-bad-signature", "packed-replay")
+# Packed flood datagrams hold as many ATTITUDE packets as fit in the link's largest datagram
+# (2048 bytes): 51 unsigned, 39 signed.
+PACK_BYTES = 2048
+KEY = bytes(range(32))  # the shared signing key of the signed modes (a benchmark's, not a secret)
 
 
 def truth(t: float) -> float:
@@ -65,17 +78,24 @@ def _autopilot(port: int, seconds: float, ready: mp.synchronize.Event, result: m
     sock.bind(("127.0.0.1", port))
     sock.settimeout(0.005)
     enc = mavlink.MAVLink(None, 1, 1)
+    if flood_mode in SIGNED_MODES:
+        enc.signing.secret_key = KEY
+        enc.signing.link_id = 0
+        enc.signing.sign_outgoing = True
+        enc.signing.timestamp = int((time.time() - 1_420_070_400) * 100_000)
     parser = mavlink.MAVLink(None, 1, 1)
     parser.robust_parsing = True
     ready.set()
+    captured = b""  # packed-replay: the first genuine signed ATTITUDE, as sent
     peer = None
     arrivals, errs, sigmas = [], [], []
     end = time.monotonic() + seconds + 3.0
     next_att = next_hb = time.monotonic()
     child = None
     while time.monotonic() < end:
-        if child is None and flood_mode.startswith("peer") and flood_go.is_set() and peer:
-            child = _fork_flood(sock, peer, flood_mode, seconds - 1.0, flood_result)
+        if child is None and flood_mode.startswith(("peer", "packed")) and flood_go.is_set() \
+                and peer:
+            child = _fork_flood(sock, peer, flood_mode, seconds - 1.0, flood_result, captured)
         try:
             data, addr = sock.recvfrom(4096)
             peer = addr
@@ -94,28 +114,47 @@ def _autopilot(port: int, seconds: float, ready: mp.synchronize.Event, result: m
                 peer)
             next_hb += 1.0
         if peer is not None and now >= next_att:
-            sock.sendto(mavlink.MAVLink_attitude_message(
-                0, 0.0, 0.0, math.remainder(truth(now), TAU), 0, 0, YAW_RATE_RPS).pack(enc), peer)
+            att = mavlink.MAVLink_attitude_message(
+                0, 0.0, 0.0, math.remainder(truth(now), TAU), 0, 0, YAW_RATE_RPS).pack(enc)
+            captured = captured or att
+            sock.sendto(att, peer)
             next_att += 0.05
     if child is not None:
         os.waitpid(child, 0)
     result.put((arrivals, errs, sigmas))
 
 
-def _payload(mode: str) -> bytes:
+def _payload(mode: str, captured: bytes) -> bytes:
     from pymavlink import mavutil
 
     mavlink = mavutil.mavlink
+    if mode == "packed":  # the autopilot's ids, a used type: every packet passes the header scan
+        return _packed(mavlink.MAVLink_attitude_message(0, 0.0, 0.0, 1.0, 0, 0, 3.0).pack(
+            mavlink.MAVLink(None, 1, 1)))
+    if mode == "packed-bad-signature":
+        forger = mavlink.MAVLink(None, 1, 1)
+        forger.signing.secret_key = bytes(32)  # not the shared key
+        forger.signing.sign_outgoing = True
+        forger.signing.timestamp = int((time.time() - 1_420_070_400) * 100_000) + 10**9
+        one = mavlink.MAVLink_attitude_message(0, 0.0, 0.0, 1.0, 0, 0, 3.0).pack(forger)
+        return b"".join(mavlink.MAVLink_attitude_message(0, 0.0, 0.0, 1.0, 0, 0, 3.0).pack(forger)
+                        for _ in range(PACK_BYTES // len(one)))
+    if mode == "packed-replay":
+        return _packed(captured)
     if mode == "peer-attitude":  # a used message type, another system: parsed to be refused
         return mavlink.MAVLink_attitude_message(0, 1.0, 1.0, 1.0, 0, 0, 3.0).pack(
             mavlink.MAVLink(None, 42, 1))
     return mavlink.MAVLink_vfr_hud_message(1, 2, 3, 4, 5, 6).pack(mavlink.MAVLink(None, 1, 1))
 
 
+def _packed(packet: bytes) -> bytes:
+    return packet * (PACK_BYTES // len(packet))
+
+
 def _fork_flood(sock: socket.socket, dest: object, mode: str, seconds: float,
-                result: mp.Queue) -> int:
+                result: mp.Queue, captured: bytes) -> int:
     """A child process sending from the inherited socket; the parent keeps reading it."""
-    payload = _payload(mode)
+    payload = _payload(mode, captured)
     pid = os.fork()
     if pid:
         return pid
@@ -157,14 +196,16 @@ def _rss_kb() -> int:
     return 0
 
 
-async def _daemon(peer_port: int, seconds: float, flood_start: mp.synchronize.Event) -> dict:
+async def _daemon(peer_port: int, seconds: float, flood_start: mp.synchronize.Event,
+                  key_path: str | None) -> dict:
     from skynav.drivers.mavlink import MavlinkLink
     from skynav.estimates import Degraded, NavEstimate
     from skynav.heading_filter import HeadingFilter
     from skynav.outputs.mavlink_output import MavlinkOutput
     from skynav.publisher import FixedRatePublisher
 
-    link = MavlinkLink(f"udpout:127.0.0.1:{peer_port}", 1, stream_rates_hz={})
+    link = MavlinkLink(f"udpout:127.0.0.1:{peer_port}", 1, stream_rates_hz={},
+                       signing_key_path=key_path)
     await link.start()
     await link.wait_connected()
     out = MavlinkOutput(link, "px4")
@@ -218,6 +259,19 @@ async def _daemon(peer_port: int, seconds: float, flood_start: mp.synchronize.Ev
 
 
 def run_mode(mode: str, seconds: float) -> None:
+    key_path = None
+    if mode in SIGNED_MODES:
+        fd, key_path = tempfile.mkstemp(prefix="mavlink-flood-", suffix=".key")
+        os.write(fd, KEY)
+        os.close(fd)
+    try:
+        _run_mode(mode, seconds, key_path)
+    finally:
+        if key_path is not None:
+            os.unlink(key_path)
+
+
+def _run_mode(mode: str, seconds: float, key_path: str | None) -> None:
     ctx = mp.get_context("spawn")
     peer_port = _free_port()
     ready, publishing, flood_go = ctx.Event(), ctx.Event(), ctx.Event()
@@ -228,7 +282,7 @@ def run_mode(mode: str, seconds: float) -> None:
     ready.wait(10.0)
 
     async def orchestrate() -> dict:
-        task = asyncio.create_task(_daemon(peer_port, seconds, publishing))
+        task = asyncio.create_task(_daemon(peer_port, seconds, publishing, key_path))
         while not publishing.is_set():
             await asyncio.sleep(0.01)
         proc = None
@@ -251,16 +305,21 @@ def run_mode(mode: str, seconds: float) -> None:
     rate = (len(sel) / (sel[-1][0] - sel[0][0])) if len(sel) > 1 else 0.0
     w1 = sum(e <= s for _, e, s in sel) / max(1, len(sel))
     w3 = sum(e <= 3 * s for _, e, s in sel) / max(1, len(sel))
+    outside = [e for _, e, s in sel if math.isfinite(s) and e > 3 * s]
+    gap_ms = 1000 * max((b[0] - a[0] for a, b in zip(sel, sel[1:], strict=False)), default=0.0)
     lk = result["link"]
     print(f"--- flood: {mode}")
     print(f"ODOMETRY at the autopilot {rate:.1f} Hz ({len(sel)} msgs; publisher ticks "
           f"{result['ticks']}, missed deadlines {result['missed']}); yaw within 1 sigma "
-          f"{w1:.3f}, within 3 sigma {w3:.3f}")
+          f"{w1:.3f}, within 3 sigma {w3:.3f}; outside 3 sigma {len(outside)} (max "
+          f"{math.degrees(max(outside, default=0.0)):.1f} deg); largest gap {gap_ms:.0f} ms")
     print(f"flooder sent {result['flood_sent']} datagrams in {seconds:g} s; kernel drops: no "
           f"matching socket {result['no_socket']}, receive buffer full {result['kernel_drops']}; "
           f"link read {lk['datagrams']} datagrams: "
           f"ignored unparsed {lk['ignored_type']}, foreign {lk['foreign']}, bad {lk['bad']}, "
-          f"used {lk['used']}; read pauses {lk['read_pauses']}")
+          f"used {lk['used']}, superseded in a packed datagram {lk['superseded']}, over the read "
+          f"budget {lk['over_budget']}, bad signature {lk['signature_rejected']}; read pauses "
+          f"{lk['read_pauses']}")
     print(f"process CPU {result['cpu']:.2f} cores; RSS growth {result['rss_growth_kb']} kB")
 
 

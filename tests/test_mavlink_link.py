@@ -932,3 +932,107 @@ def test_a_link_change_is_logged_once(caplog):
     assert lines[0] == "autopilot link up"
     assert "no autopilot traffic for 0.3 s" in lines[1]
     assert lines[2] == "mavlink: working again"
+
+
+# --------------------------------------------------------------------------- packed datagrams
+
+
+def _packed_attitudes(enc, yaws) -> bytes:
+    """One datagram holding an ATTITUDE packet per yaw (rad), in order."""
+    out = b""
+    for i, yaw in enumerate(yaws):
+        out += mavlink.MAVLink_attitude_message(i, 0.0, 0.0, yaw, 0, 0, 0.1).pack(enc)
+        enc.seq = (enc.seq + 1) % 256
+    return out
+
+
+def test_a_packed_datagram_is_parsed_for_its_newest_attitude_only():
+    """51 ATTITUDE packets in one datagram from the autopilot's address: the link decodes the last
+    one (the newest attitude) and counts the other 50 as superseded, unparsed. A datagram that also
+    carries other used messages gives each of them (the newest of each state message)."""
+
+    async def main():
+        port = free_port()
+        atts, fixes = [], []
+        link = await started(MavlinkLink(f"udpin:127.0.0.1:{port}", 1, timesync_interval_s=0,
+                                         stream_rates_hz={}, on_attitude=atts.append,
+                                         on_gnss=fixes.append))
+        ap = Peer(port)
+        enc = ap.encoder()
+        try:
+            ap.send(heartbeat(), enc)
+            await pump([ap], 0.05)
+            yaws = [0.01 * i for i in range(51)]
+            ap.raw(_packed_attitudes(enc, yaws))
+            assert await wait_for(lambda: len(atts) >= 1, peers=[ap])
+            await pump([ap], 0.05)
+            gps = mavlink.MAVLink_gps_raw_int_message(1, 3, 10_000_000, 20_000_000, 1000,
+                                                      0, 0, 0, 0, 9).pack(enc)
+            ap.raw(_packed_attitudes(enc, [0.5, 0.6]) + gps + _packed_attitudes(enc, [0.7]))
+            assert await wait_for(lambda: len(atts) >= 2 and fixes, peers=[ap])
+            await pump([ap], 0.05)
+        finally:
+            await link.stop()
+            ap.close()
+        return atts, fixes, link.stats()
+
+    atts, fixes, stats = run(main())
+    assert len(atts) == 2 and len(fixes) == 1
+    assert math.isclose(atts[0].yaw, 0.50, abs_tol=1e-6)
+    assert math.isclose(atts[1].yaw, 0.70, abs_tol=1e-6)
+    assert stats["superseded"] == 50 + 2
+    assert stats["received"] == 1 + 51 + 4
+
+
+def test_parsing_is_bounded_per_datagram_and_per_wake_up():
+    """Datagrams packed with used messages that cannot supersede each other (TIMESYNC answers)
+    are parsed at most MAX_PARSED_PER_DATAGRAM packets each, and at most MAX_PARSED_PER_WAKE per
+    wake-up of the reader; the rest is counted, never silently lost."""
+    from skynav.drivers.mavlink import link as link_module
+
+    parses_per_wake: list[int] = []
+
+    async def main():
+        port = free_port()
+        link = await started(MavlinkLink(f"udpin:127.0.0.1:{port}", 1, timesync_interval_s=0,
+                                         stream_rates_hz={}))
+        parse = link._mav.parse_buffer
+        calls = [0]
+
+        def counting_parse(data):
+            calls[0] += 1
+            return parse(data)
+
+        link._mav.parse_buffer = counting_parse
+        on_readable = link._on_readable
+
+        def counted_wake():
+            calls[0] = 0
+            on_readable()
+            parses_per_wake.append(calls[0])
+
+        link._detach_reader()
+        link._on_readable = counted_wake
+        link._attach_reader()
+        ap = Peer(port)
+        enc = ap.encoder()
+        try:
+            ap.send(heartbeat(), enc)
+            await pump([ap], 0.05)
+            one = mavlink.MAVLink_timesync_message(5, 7).pack(enc)  # an answer nobody asked for
+            datagram = one * 40
+            for _ in range(50):  # a backlog: 50 datagrams of 40 packets wait in the socket
+                ap.raw(datagram)
+            await pump([ap], 0.3)
+        finally:
+            await link.stop()
+            ap.close()
+        return link.stats()
+
+    stats = run(main())
+    assert max(parses_per_wake) <= link_module.MAX_PARSED_PER_WAKE
+    parsed = stats["ignored_type"]  # every TIMESYNC that was parsed was an unasked answer
+    assert stats["datagrams"] == 51
+    assert parsed <= 50 * link_module.MAX_PARSED_PER_DATAGRAM
+    assert parsed + stats["over_budget"] == 50 * 40
+    assert stats["over_budget"] > 0 and stats["read_pauses"] > 0

@@ -83,8 +83,18 @@ AttitudeCallback = Callable[[AttitudeSample], None]
 LinkCallback = Callable[[bool], None]
 
 TICK_S = 0.1  # housekeeping period of a session (link timeout, TIMESYNC, interval requests)
-READ_CHUNK = 32  # datagrams fetched per read call
+READ_CHUNK = 8  # datagrams fetched per read call (the budget is checked after each datagram)
 MAX_ITEMS_PER_WAKE = 512
+# Packets parsed (CRC, signature, unpacking: 20-60 us each) per datagram and per wake-up. A genuine
+# autopilot sends one packet per datagram, or a few when its UDP writer coalesces; a datagram packed
+# with dozens of used packets is a flood, and parsing all of them let one read call cost 12-65 ms.
+MAX_PARSED_PER_DATAGRAM = 8
+MAX_PARSED_PER_WAKE = 64
+# Messages that carry a state (the newest replaces the older ones): of several in one datagram
+# only the last is parsed, the others are counted as superseded. TIMESYNC and COMMAND_ACK are
+# events (each answers something) and are all parsed, within MAX_PARSED_PER_DATAGRAM.
+STATE_MESSAGES = frozenset({MSG_HEARTBEAT, MSG_SYSTEM_TIME, MSG_GPS_RAW_INT, MSG_ATTITUDE,
+                            MSG_GLOBAL_POSITION_INT})
 
 # The counters every link reports (stats()), grouped into the four classes of traffic.
 FOREIGN = ("foreign_system", "foreign_component", "foreign_address", "before_autopilot")
@@ -94,7 +104,24 @@ _COUNTERS = (
     "timesync_answered", "timesync_requests_sent", "timesync_responses", "interval_requests_sent",
     "interval_accepted", "interval_refused", "sent", "send_errors", "send_no_peer",
     "callback_errors", "link_losses", "transport_errors", "read_pauses", "datagrams",
+    "superseded", "over_budget",
 )
+
+
+def _packet_spans(data: bytes, headers: list[PacketHeader]) -> tuple[list[int], list[int]]:
+    """Offsets and sizes (bytes) of the packets :func:`scan_headers` found in ``data``."""
+    offsets, sizes = [], []
+    i = 0
+    for _ in headers:
+        if data[i] == mavlink.PROTOCOL_MARKER_V2:
+            size = 12 + data[i + 1] + (mavlink.MAVLINK_SIGNATURE_BLOCK_LEN
+                                       if data[i + 2] & mavlink.MAVLINK_IFLAG_SIGNED else 0)
+        else:
+            size = 8 + data[i + 1]
+        offsets.append(i)
+        sizes.append(size)
+        i += size
+    return offsets, sizes
 
 
 def _reset_parser(mav: Any) -> None:
@@ -190,6 +217,9 @@ class MavlinkLink(ReconnectingDevice):
         self._loop: asyncio.AbstractEventLoop | None = None
         self._reader_fd: int | None = None
         self._paused = False
+        self._t_budget_end = math.inf  # perf_counter() when this wake-up's read budget ends
+        self._parse_left = MAX_PARSED_PER_WAKE
+        self._backlog: list[tuple[bytes, object]] = []  # fetched, not yet handled (budget spent)
         self._pause_times: deque[float] = deque(maxlen=10)
         self._failure: str | None = None
         self._opened = asyncio.Event()
@@ -228,6 +258,7 @@ class MavlinkLink(ReconnectingDevice):
         self._writer.transport = transport
         self._failure = None
         _reset_parser(self._mav)
+        self._backlog = []
         self._attach_reader()
         self._opened.set()
         log.info("mavlink %s: open", self.url)
@@ -466,32 +497,47 @@ class MavlinkLink(ReconnectingDevice):
 
     # ------------------------------------------------------------------ receiving
     def _on_readable(self) -> None:
-        """Drain the transport within the read budget (called by the loop when readable)."""
+        """Drain the transport within the read budget (called by the loop when readable). The
+        budget (time and packets parsed) is checked after every datagram and inside every
+        datagram (:meth:`_on_datagram`); datagrams already fetched when it runs out wait in
+        ``_backlog`` (at most ``READ_CHUNK`` - 1) for the next turn."""
         tr = self._transport
         if tr is None:
             return
-        t_end = time.perf_counter() + self.config.read_budget_s
+        self._t_budget_end = time.perf_counter() + self.config.read_budget_s
+        self._parse_left = MAX_PARSED_PER_WAKE
         n = 0
         while True:
-            try:
-                items = tr.read(READ_CHUNK)
-            except OSError as exc:
-                self._transport_failed(exc)
-                return
-            if not items:
-                return
+            from_backlog = bool(self._backlog)
+            if from_backlog:
+                items, self._backlog = self._backlog, []
+            else:
+                try:
+                    items = tr.read(READ_CHUNK)
+                except OSError as exc:
+                    self._transport_failed(exc)
+                    return
+                if not items:
+                    return
             t = self._monotonic()
-            for data, addr in items:
+            for k, (data, addr) in enumerate(items):
                 if tr.stream:
                     self._on_bytes(data, t)
                 else:
                     self._on_datagram(data, addr, t)
-            if len(items) < READ_CHUNK and not tr.stream:
+                if not tr.stream and self._budget_spent() and k + 1 < len(items):
+                    self._backlog = items[k + 1:]
+                    self._pause_reading()
+                    return
+            if len(items) < READ_CHUNK and not tr.stream and not from_backlog:
                 return  # drained
             n += len(items)
-            if n >= MAX_ITEMS_PER_WAKE or time.perf_counter() >= t_end:
+            if n >= MAX_ITEMS_PER_WAKE or self._budget_spent():
                 break
         self._pause_reading()
+
+    def _budget_spent(self) -> bool:
+        return self._parse_left <= 0 or time.perf_counter() >= self._t_budget_end
 
     def _pause_reading(self) -> None:
         """Budget spent with data still waiting: stop reading for ``read_pause_s``."""
@@ -511,6 +557,8 @@ class MavlinkLink(ReconnectingDevice):
         self._paused = False
         if self._transport is not None and self._reader_fd is None:
             self._attach_reader()
+            if self._backlog:  # fetched before the pause: not waiting in the socket any more
+                self._on_readable()
 
     def _transport_failed(self, exc: BaseException) -> None:
         """The device went away (unplugged adapter, closed socket): the session ends and the base
@@ -536,11 +584,38 @@ class MavlinkLink(ReconnectingDevice):
         if tr is not None and tr.locked and tr.peer is not None and addr != tr.peer:
             self._count(headers, "foreign_address")  # defensive: a connected socket filters
             return
-        if not any(self._wanted(h) for h in headers):
+        wanted = [self._wanted(h) for h in headers]
+        if not any(wanted):
             for h in headers:
                 self._count_unwanted(h)
             return
+        if len(headers) == 1:
+            self._parse_packets(data, t, addr)
+            return
+        # Packed: parse each used packet on its own, the newest of each state message only, at
+        # most MAX_PARSED_PER_DATAGRAM, and stop when the wake-up's budget is spent.
+        newest = {h.msgid: i for i, h in enumerate(headers) if wanted[i]
+                  and h.msgid in STATE_MESSAGES}
+        parsed = 0
+        for i, (h, off, size) in enumerate(zip(headers, *_packet_spans(data, headers),
+                                               strict=True)):
+            if not wanted[i]:
+                self._count_unwanted(h)
+            elif h.msgid in STATE_MESSAGES and newest[h.msgid] != i:
+                self.traffic["received"] += 1
+                self.traffic["superseded"] += 1
+            elif parsed >= MAX_PARSED_PER_DATAGRAM or self._budget_spent():
+                self.traffic["received"] += 1
+                self.traffic["over_budget"] += 1
+            else:
+                parsed += 1
+                self._parse_packets(data[off:off + size], t, addr)
+
+    def _parse_packets(self, data: bytes, t: float, addr: object) -> None:
+        """Parse whole packets with pymavlink and dispatch them (one unit of the parse budget
+        per packet)."""
         messages = self._mav.parse_buffer(data) or []
+        self._parse_left -= max(1, len(messages))
         if self._mav.buf_len() > 0:  # bytes left over: a broken packet; do not let it eat the next
             self.traffic["malformed"] += 1
             _reset_parser(self._mav)
