@@ -29,6 +29,7 @@ from skynav.hil.rover_sim import RoverSim, SimConfig
 from skynav.sky_pipeline import SkyPipeline, mounts_from_config
 
 TAU = 2.0 * math.pi
+FORGED_HZ = 100.0  # rate of the forger's ATTITUDE
 
 
 @dataclass(frozen=True)
@@ -37,7 +38,9 @@ class Fault:
 
     kind: "none"; "bias" (truth + value); "constant" (value, whatever the vehicle does);
     "noise" (truth + white noise of standard deviation value); "square" (truth + value, the sign
-    alternating every second: a bias that keeps changing)."""
+    alternating every second: a bias that keeps changing); "forged": the genuine samples go on
+    unchanged, and a forger (unsigned MAVLink from the autopilot's address) adds ATTITUDE at
+    ``FORGED_HZ`` with zero roll and pitch and the yaw rate ``value``, interleaved with them."""
 
     kind: str
     value: float = 0.0
@@ -49,7 +52,7 @@ class Fault:
         return "none" if self.kind == "none" else f"{self.kind} {self.value:g} rad/s"
 
     def rate(self, t: float, true_rate: float, rng: np.random.Generator) -> float:
-        if self.kind == "none" or not self.t_on <= t < self.t_off:
+        if self.kind in ("none", "forged") or not self.t_on <= t < self.t_off:
             return true_rate
         if self.kind == "bias":
             return true_rate + self.value
@@ -91,11 +94,13 @@ def run_case(
     estimate_hz: float = 50.0,
     make_filter: Callable[[], HeadingFilter] | None = None,
     variance_scale: float = 1.0,
+    trace: list[tuple[float, float, float, bool]] | None = None,
 ) -> CaseResult:
     """One simulated run; see the module docstring. ``variance_scale`` multiplies the variance
     of every fix the filter gets (the compass over-states it on this simulator: its fixes' rms
     error is about 0.2 of their sigma; 0.045 makes them honest), to show that the result does not
-    rest on that margin."""
+    rest on that margin. ``trace``, when given, receives (t s, error rad, sigma rad, valid) of
+    every estimate."""
     sim_cfg = SimConfig(seed=seed, side_m=12.0, speed_mps=1.5)
     sim = RoverSim(sim_cfg)
     units: list[dict[str, object]] = [{"unit": 0, "azimuth_deg": 0.0, "elevation_deg": 90.0}]
@@ -127,6 +132,10 @@ def run_case(
     events += [(k / rate_hz, 0, "rate") for k in range(int(seconds * rate_hz))]
     events += [(k / sky_hz + 0.003, 1, "sky") for k in range(int(seconds * sky_hz))]
     events += [(k / estimate_hz + 0.0041, 2, "est") for k in range(int(seconds * estimate_hz))]
+    if fault.kind == "forged":
+        first, last = fault.t_on, min(fault.t_off, seconds)
+        events += [(first + (k + 0.37) / FORGED_HZ, 0, "forged")
+                   for k in range(int((last - first) * FORGED_HZ))]
     events.sort()
     est_t, est_h, est_var, est_valid, est_truth, est_distrusted = [], [], [], [], [], []
     prev_pitch = None
@@ -144,6 +153,8 @@ def run_case(
             sky.on_attitude(
                 AttitudeSample(t, tr.roll_rad, tr.pitch_rad, math.nan, 0.0, q, r, "simulation")
             )
+        elif kind == "forged":
+            sky.on_attitude(AttitudeSample(t, 0.0, 0.0, math.nan, 0.0, 0.0, fault.value, "forger"))
         elif kind == "sky":
             channels, _, _ = sim.sky(tr)
             t_ms = round(t * 1000.0)
@@ -164,6 +175,8 @@ def run_case(
     valid = np.array(est_valid)
     err = _errors(h, np.array(est_truth))
     inside = err <= 3.0 * sigma
+    if trace is not None:
+        trace.extend(zip(ts.tolist(), err.tolist(), sigma.tolist(), valid.tolist(), strict=True))
     on = (ts >= fault.t_on) & (ts < fault.t_off) if fault.kind != "none" else ts >= 0.0
     vf, va = valid & on, valid
 
@@ -189,6 +202,9 @@ def run_case(
     )
 
 
+# Forged yaw rates (rad/s): none (a still vehicle), slow and fast turns either way.
+FORGED_RATES = (0.0, 0.2, -0.2, 0.5, 1.0)
+
 DEFAULT_FAULTS = (
     Fault("none"),
     *(Fault("bias", b) for b in (0.01, 0.02, 0.05, -0.05, 0.1, -0.1)),
@@ -197,6 +213,7 @@ DEFAULT_FAULTS = (
     *(Fault("constant", c) for c in (0.0, 0.3, 3.0, -30.0)),
     Fault("noise", 1.0),
     Fault("square", 0.3),
+    *(Fault("forged", v) for v in FORGED_RATES),
 )
 
 

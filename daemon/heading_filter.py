@@ -29,6 +29,14 @@ at every fix. The gyro becomes *distrusted* (:attr:`HeadingFilter.gyro_trusted` 
   interval ("implausible_rate": a step no vehicle makes; the onset of a spoof);
 * a rate sample is faster than ``max_rate_rps`` ("implausible_rate": no vehicle turns that fast;
   the sample is dropped);
+* the rate stream *chatters*: ``chatter_reversals`` steps within ``chatter_window_s``, each larger
+  than a plausible change (``rate_jitter_rps`` plus ``chatter_accel_rps2`` times the interval) and
+  each in the opposite direction to the one before ("inconsistent_rate"). No vehicle's yaw rate
+  jumps back and forth like that; two sources interleaved on one stream do (a forger sending
+  ATTITUDE from the autopilot's address between the genuine samples, with a rate within the
+  per-sample step check of the truth). Before the count is reached, and for any single such step,
+  the heading's variance grows faster (below), so that the first tenths of a second of a forgery
+  are not confidently wrong;
 * the estimated bias exceeds ``max_bias_rps`` ("bias_too_large").
 
 While distrusted, the output is the sky track (valid within ``max_propagation_s`` of a fix, with a
@@ -62,6 +70,16 @@ Model and noise parameters (units; defaults and why)
 
 The exact discrete process noise of this model over an interval of integrated gyro time D (wall
 time dt) is Q = [[q_g D + q_b D^3/3, -q_b D^2/2], [-q_b D^2/2, q_b dt]].
+
+Reversing rate steps widen the variance: once the last ``chatter_window_s`` hold a step beyond
+the plausible one (as above) and one back, the largest of them, halved, is a rate error u (rad/s)
+the stream itself admits (of two values that alternate, either may be the truth); while it
+lasts the gyro track's variance grows by
+u**2 * 1 s per second on top of ``gyro_noise_rps**2`` (an angle random walk that reaches u * tau
+after tau = 1 s, and over-bounds it for the shorter intervals between fixes). Any single step
+beyond the plausible also widens the *output* (not the track, whose gate must keep judging the
+gyro) by (u * tau)**2 for ``chatter_window_s``, tau the time since the step: the first forged
+sample looks like any step, and until the next fixes judge it the heading must admit it.
 
 Rate integration
 ----------------
@@ -141,6 +159,8 @@ _RHO_MIN = 0.02
 _RHO_CAP = 9.0
 # Largest factor by which repeated distrust lengthens the agreement needed to trust again.
 _MAX_RETRUST_FACTOR = 16.0
+# Correlation time (s) with which an admitted rate error u becomes white noise: u**2 * this.
+_STEP_ERROR_CORRELATION_S = 1.0
 
 
 def euler_yaw_rate(roll: float, pitch: float, q_rps: float, r_rps: float) -> float:
@@ -169,8 +189,9 @@ class HeadingFilterState:
 
     ``gyro_trusted``: the yaw rate propagates the output; False while the gyro disagrees with the
     sky (``Degraded.GYRO_DISTRUSTED``). ``distrust_reason``: "" when trusted, else
-    "disagrees_with_sky", "implausible_rate" or "bias_too_large". ``bias_rps`` and
-    ``bias_sigma_rps``: the gyro track's bias estimate and its standard deviation (rad/s).
+    "disagrees_with_sky", "implausible_rate", "inconsistent_rate" or "bias_too_large".
+    ``bias_rps`` and ``bias_sigma_rps``: the gyro track's bias estimate and its standard deviation
+    (rad/s).
     ``last_fix_t``: the newest fix applied to the output (-inf before the first).
     """
 
@@ -354,6 +375,11 @@ class HeadingFilter:
     max_yaw_accel_rps2 : largest plausible change of the yaw rate between two samples, per
         second (rad/s^2). A rover rarely exceeds 10 rad/s^2; the default, 50, leaves room for
         vibration and a kerb strike (1 rad/s between two samples at 50 Hz, 2.5 at 20 Hz).
+    rate_jitter_rps, chatter_accel_rps2 : a step of the rate between two samples up to
+        ``rate_jitter_rps`` plus ``chatter_accel_rps2`` times their interval is plausible (noise,
+        vibration, a turn starting); a larger one widens the variance and may be a reversal.
+    chatter_reversals, chatter_window_s : this many reversing steps within this window (s)
+        distrust the gyro ("inconsistent_rate").
     cusum_k, cusum_h : the CUSUM on normalised innovations (allowance and threshold, sigmas).
     window_fixes, window_chi2 : the chi-square test over the last accepted fixes (count; mean
         normalised innovation squared).
@@ -380,6 +406,10 @@ class HeadingFilter:
         retrust_s: float = 5.0,
         retrust_memory_s: float = 60.0,
         max_yaw_accel_rps2: float = 50.0,
+        rate_jitter_rps: float = 0.05,
+        chatter_accel_rps2: float = 10.0,
+        chatter_reversals: int = 3,
+        chatter_window_s: float = 0.5,
         cusum_k: float = 0.5,
         cusum_h: float = 8.0,
         window_fixes: int = 10,
@@ -392,11 +422,13 @@ class HeadingFilter:
             "max_bias_rps": max_bias_rps, "bias_trust_sigma_rps": bias_trust_sigma_rps,
             "max_rate_rps": max_rate_rps, "flip_rad": flip_rad, "window_chi2": window_chi2,
             "max_yaw_accel_rps2": max_yaw_accel_rps2, "cusum_h": cusum_h,
+            "chatter_window_s": chatter_window_s,
         }
         non_negative = {
             "confirm_s": confirm_s, "bias_noise_rps": bias_noise_rps,
             "bias_init_sigma_rps": bias_init_sigma_rps, "retrust_s": retrust_s,
             "retrust_memory_s": retrust_memory_s, "cusum_k": cusum_k,
+            "rate_jitter_rps": rate_jitter_rps, "chatter_accel_rps2": chatter_accel_rps2,
         }
         for name, value in positive.items():
             if not (_is_number(value) and math.isfinite(value) and value > 0):
@@ -404,7 +436,8 @@ class HeadingFilter:
         for name, value in non_negative.items():
             if not (_is_number(value) and math.isfinite(value) and value >= 0):
                 raise ParameterError(name, value, "a finite number >= 0")
-        for name, value in (("confirm_count", confirm_count), ("window_fixes", window_fixes)):
+        for name, value in (("confirm_count", confirm_count), ("window_fixes", window_fixes),
+                            ("chatter_reversals", chatter_reversals)):
             if isinstance(value, bool) or not (isinstance(value, int) and value >= 1):
                 raise ParameterError(name, value, "an integer >= 1")
         if not (_is_number(history_s) and math.isfinite(history_s)
@@ -436,11 +469,16 @@ class HeadingFilter:
         self.max_yaw_accel_rps2 = float(max_yaw_accel_rps2)
         self.cusum_k = float(cusum_k)
         self.cusum_h = float(cusum_h)
+        self.rate_jitter_rps = float(rate_jitter_rps)
+        self.chatter_accel_rps2 = float(chatter_accel_rps2)
+        self.chatter_reversals = chatter_reversals
+        self.chatter_window_s = float(chatter_window_s)
         self.reset_counter = 0
         self.counts: dict[str, int] = dict.fromkeys(
             ("fixes_accepted", "fixes_rejected", "discontinuities", "fixes_late", "fixes_stale",
              "fixes_duplicate", "fixes_invalid", "rates", "rates_stale", "rates_invalid",
-             "rates_implausible", "clock_jumps", "gyro_distrusted", "gyro_retrusted"),
+             "rates_implausible", "rate_steps", "clock_jumps", "gyro_distrusted",
+             "gyro_retrusted"),
             0,
         )
         self._restart()
@@ -464,6 +502,9 @@ class HeadingFilter:
         self._kT: list[float] = []
         self._kq: list[float] = []
         self._kr: list[float] = []
+        # Steps of the rate beyond the plausible (time s, excess rad/s signed), newest last,
+        # within chatter_window_s.
+        self._steps: deque[tuple[float, float]] = deque()
         bias, p_bias = (self._gyro.beta, self._gyro.p11) if keep_gyro else (0.0, self.p_bias0)
         self._gyro = _Track(self.q_bias)
         self._gyro.beta, self._gyro.p11 = bias, p_bias
@@ -626,9 +667,10 @@ class HeadingFilter:
             self._distrust(t_mono, "implausible_rate")
         if kt and t_mono - kt[-1] <= self.max_rate_age_s:
             h = t_mono - kt[-1]
+            u = self._rate_step(t_mono, yaw_rate_rps - self._kr[-1], h)
             g = self._kg[-1] + 0.5 * (self._kr[-1] + yaw_rate_rps) * h
             tt = self._kT[-1] + h
-            q = self._kq[-1] + self.q_gyro * h
+            q = self._kq[-1] + (self.q_gyro + u * u * _STEP_ERROR_CORRELATION_S) * h
         else:
             g, tt, q = self._gyro_angle(t_mono)
         kt.append(t_mono)
@@ -643,6 +685,38 @@ class HeadingFilter:
             shift = TAU * round(g / TAU)
             self._kg = [x - shift for x in self._kg]
         return True
+
+    def _rate_step(self, t: float, step: float, h: float) -> float:
+        """Judge the step ``step`` (rad/s) of the rate over ``h`` s: remember it when it exceeds
+        the plausible, distrust the gyro on ``chatter_reversals`` reversing steps within
+        ``chatter_window_s``. Returns the rate error u (rad/s) the recent steps admit."""
+        steps = self._steps
+        while steps and t - steps[0][0] > self.chatter_window_s:
+            steps.popleft()
+        excess = abs(step) - self.rate_jitter_rps - self.chatter_accel_rps2 * h
+        if excess > 0.0:
+            self.counts["rate_steps"] += 1
+            steps.append((t, math.copysign(excess, step)))
+            reversals = sum(1 for a, b in zip(steps, list(steps)[1:], strict=False)
+                            if (a[1] > 0.0) != (b[1] > 0.0))
+            if reversals >= self.chatter_reversals:
+                self._distrust(t, "inconsistent_rate")
+        if not any((a[1] > 0.0) != (b[1] > 0.0) for a, b in zip(steps, list(steps)[1:],
+                                                                  strict=False)):
+            return 0.0  # one step, or steps one way: a turn, a kerb; not two sources
+        return 0.5 * max(abs(x) for _, x in steps)
+
+    def _step_variance(self, t_now: float) -> float:
+        """Output variance (rad^2) for the rate steps of the last ``chatter_window_s``: a step
+        beyond the plausible may be the onset of a second source (its first sample looks like
+        any single step), so until the sky has judged it the heading admits (u * tau)**2, u half
+        the largest excess (rad/s), tau the time since the oldest such step (s)."""
+        steps = self._steps
+        if not steps or t_now - steps[-1][0] > self.chatter_window_s:
+            return 0.0
+        u = 0.5 * max(abs(x) for _, x in steps)
+        tau = t_now - steps[0][0]
+        return (u * tau) ** 2 if tau > 0.0 else 0.0
 
     def propagate_attitude(self, sample: AttitudeSample) -> bool:
         """Add the rate of an :class:`AttitudeSample` (FRD body rates, rad/s), converted to the
@@ -837,6 +911,7 @@ class HeadingFilter:
         if self._trusted:
             g, tt, q = self._gyro_angle(t_now)
             heading, variance = self._gyro.heading(t_now, g, tt, q)
+            variance += self._step_variance(t_now)
         else:
             heading, variance = self._sky.heading(t_now, 0.0, 0.0, self._sky_q(t_now))
         t_fix = self._out().t_ref

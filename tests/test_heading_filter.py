@@ -523,3 +523,68 @@ def test_an_attitude_outage_while_turning_does_not_distrust_the_gyro():
     _sky_and_gyro(hf, 18.0, 25.0, lambda t: omega, truth, on_estimate=check)
     assert hf.gyro_trusted and hf.state().distrust_events == 0
     assert np.mean(np.array(errors) <= 3.0) >= 0.99
+
+
+# --------------------------------------------------------------------------- a second source
+
+
+def _genuine_and_forged(hf: HeadingFilter, t0: float, t1: float, omega: float, forged: float,
+                        truth, on_estimate) -> None:
+    """The genuine rate omega at 20 Hz, a forger's ``forged`` at 100 Hz interleaved with it (the
+    same stream, as ATTITUDE from the autopilot's address arrives), fixes of truth(t) at 10 Hz
+    with an honest 0.3 deg noise, estimates at 50 Hz."""
+    rng = np.random.default_rng(5)
+    events = [(k / 20.0, "genuine") for k in range(round(t0 * 20), round(t1 * 20))]
+    events += [(k / 100.0 + 0.0037, "forged") for k in range(round(t0 * 100), round(t1 * 100))]
+    events += [(k / 10.0 + 0.002, "fix") for k in range(round(t0 * 10), round(t1 * 10))]
+    events += [(k / 50.0 + 0.004, "estimate") for k in range(round(t0 * 50), round(t1 * 50))]
+    for t, kind in sorted(events):
+        if kind == "genuine":
+            hf.propagate_rate(t, omega)
+        elif kind == "forged":
+            hf.propagate_rate(t, forged)
+        elif kind == "fix":
+            hf.correct(t, truth(t) + rng.normal(0.0, math.radians(0.3)), math.radians(0.3) ** 2)
+        else:
+            on_estimate(t, *hf.estimate(t)[:3])
+
+
+@pytest.mark.parametrize("forged", [0.0, 0.6, 0.8])
+def test_a_second_rate_source_interleaved_is_distrusted_at_once_and_never_confidently_wrong(
+        forged):
+    """A forger's rate within the per-sample step check of the truth (|forged - true| < 1 rad/s)
+    interleaved with the genuine samples: the gyro is distrusted within 0.15 s of the onset as
+    "inconsistent_rate", and no valid estimate lies outside 3 sigma (before: the first 0.3 s of
+    the forgery gave estimates 5 to 7 sigma off, with sigma 0.4 deg)."""
+    omega = 0.3
+    truth = lambda t: 0.5 + omega * t  # noqa: E731
+    hf = HeadingFilter()
+    _sky_and_gyro(hf, 0.0, 10.0, lambda t: omega, truth, fix_noise_deg=0.3)
+    assert hf.gyro_trusted
+    z = []
+
+    def check(t, h, var, valid):
+        if valid:
+            z.append(ang_err(h, truth(t)) / math.sqrt(var))
+
+    _genuine_and_forged(hf, 10.0, 20.0, omega, forged, truth, check)
+    st = hf.state()
+    assert not st.gyro_trusted and st.distrust_reason == "inconsistent_rate"
+    assert 10.0 <= st.distrusted_since <= 10.15
+    assert len(z) > 450 and max(z) <= 3.0, max(z)
+
+
+def test_a_smooth_turn_and_a_single_kerb_strike_are_not_a_second_source():
+    """Rate steps one way (a turn starting at 10 rad/s^2 sampled at 20 Hz) and a single spike and
+    back (a kerb strike) neither distrust the gyro nor widen its variance for long."""
+    hf = HeadingFilter()
+    t, rate = 0.0, 0.0
+    hf.correct(0.0, 1.0, 1e-4)
+    for k in range(200):
+        t = k / 20.0
+        if 40 <= k < 44:
+            rate += 0.5  # 10 rad/s^2 for 0.2 s, to 2 rad/s
+        hf.propagate_rate(t, rate + (1.0 if k == 120 else 0.0))  # one spike of 1 rad/s
+    assert hf.gyro_trusted
+    assert hf.counts["rate_steps"] == 2  # the spike up and back
+    assert hf._step_variance(t) == 0.0  # the widening is over once the window has passed
