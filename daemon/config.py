@@ -411,6 +411,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "signing_key_id": Key("", zenoh_session.key_id_problem,
                               'the id consumers look the key up by ("": the vehicle name)'),
         "open_timeout_s": Key(5.0, _real(0.1, 120), "bound on opening the Zenoh session (s)"),
+        "required": Key(False, Flag(), "a session that cannot be opened at start (a listen port "
+                        "taken) stops the daemon (exit 2) instead of running degraded "
+                        "(zenoh_down) and retrying"),
     },
     "publisher": {
         "rate_hz": Key(50.0, _real(1, 400), "fixed output rate (Hz)"),

@@ -29,6 +29,7 @@ class Degraded(enum.IntFlag):
     SENSOR_FAULT = 1 << 11  # the skylight sensor reports a fault in its status field
     TIME_UNTRUSTED = 1 << 12  # UTC stepped: no sun (and so no heading) until it is steady again
     RELOCALIZING = 1 << 13  # on a stored map, the rover has not yet recognised where it is
+    ZENOH_DOWN = 1 << 14  # the Zenoh session could not be opened (a port taken): being retried
 
     def describe(self) -> str:
         """Short, stable, space-separated names for logs and status lines ("ok" when NONE)."""

@@ -53,6 +53,7 @@ PROVIDES = {
     Degraded.SENSOR_FAULT: "no heading from the readings the sensor flags as faulty",
     Degraded.TIME_UNTRUSTED: "no valid heading until the UTC time has been steady for a while",
     Degraded.RELOCALIZING: "heading; the position is unknown until a stored place is recognised",
+    Degraded.ZENOH_DOWN: "MAVLink output only; the Zenoh session is retried with backoff",
 }
 
 # Reading outcomes that another flag explains (SkyPipelineState.last_status).
