@@ -195,10 +195,17 @@ class CoreRunner(Component):
         await super().stop()
 
     @property
+    def map_exit_code(self) -> int:
+        """The exit status the map asks for: 0 when saved; 75 (EX_TEMPFAIL) when unwritten rows
+        wait in a journal for the next start; 74 (EX_IOERR) when rows are lost."""
+        r = self.close_result
+        return 0 if r is None or self.map_saved else r.exit_code
+
+    @property
     def map_saved(self) -> bool:
         """False when rows the map accepted are not in its file at the end (journaled for the
-        next start, or lost: the store's log line says which); the daemon then exits with a
-        runtime fault."""
+        next start, or lost: the store's log line says which); the daemon then exits with
+        :attr:`map_exit_code`."""
         r = self.close_result
         return r is None or (r.committed and not r.not_offered)
 

@@ -40,6 +40,7 @@ import math
 import operator
 import os
 import sqlite3
+import stat
 import threading
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager, suppress
@@ -92,6 +93,7 @@ __all__ = [
     "APPLICATION_ID",
     "EXIT_JOURNALED",
     "EXIT_LOST",
+    "default_spill_dirs",
     "MIGRATIONS",
     "SCHEMA_VERSION",
     "CloseResult",
@@ -112,6 +114,10 @@ DEFAULT_MAX_PENDING_ROWS = 10_000
 #: EX_TEMPFAIL, they are kept in a journal and replayed at the next start; EX_IOERR, they are lost.
 EXIT_JOURNALED = 75
 EXIT_LOST = 74
+# Where a journal goes outside systemd (no $RUNTIME_DIRECTORY): a RAM filesystem of this user, which
+# a full disk does not affect.
+_USER_RUNTIME_NAME = "skynav"
+_SHM_DIR = Path("/dev/shm")
 
 # Errors after which the connection itself is suspect (opened read-only, file replaced, I/O
 # fault): the next write attempt reconnects instead of reusing it.
@@ -238,6 +244,59 @@ class PendingSummary:
         if self.meta_keys:
             parts.append(f"meta {', '.join(self.meta_keys)}")
         return ", ".join(parts) if parts else "nothing"
+
+
+def _refuse_special_side_files(path: Path) -> None:
+    """``<map>-wal`` and ``-shm`` must be regular files when they exist: SQLite would open a FIFO,
+    a device or a socket in their place and then block on it, read garbage from it, or silently
+    fall back to a read-only map."""
+    for side in (Path(f"{path}-wal"), Path(f"{path}-shm")):
+        try:
+            st = os.lstat(side)
+        except FileNotFoundError:
+            continue
+        if not stat.S_ISREG(st.st_mode):
+            kind = ("a FIFO" if stat.S_ISFIFO(st.st_mode) else
+                    "a directory" if stat.S_ISDIR(st.st_mode) else
+                    "a socket" if stat.S_ISSOCK(st.st_mode) else "a device or special file")
+            raise MapStoreError(path, f"{side.name} is {kind}, not a regular file; SQLite's side "
+                                      "files must be files: remove it (the map itself is intact)")
+
+
+def _private_dir(path: Path) -> Path | None:
+    """``path`` as a directory only this user can enter: created 0700 if missing; an existing one
+    must be a real directory (not a link) owned by this user with no group or other access (a
+    directory someone else made in a shared place could be read or swapped under us)."""
+    with suppress(FileExistsError, OSError):
+        path.mkdir(mode=0o700)
+    try:
+        st = os.lstat(path)
+    except OSError:
+        return None
+    if not stat.S_ISDIR(st.st_mode) or st.st_uid != os.geteuid() or st.st_mode & 0o077:
+        log.warning("map store: not using %r for the shutdown journal (not a private directory "
+                    "of this user)", os.fspath(path))
+        return None
+    return path
+
+
+def default_spill_dirs(map_dir: Path, environ: os._Environ[str] | dict[str, str] | None = None,
+                       shm_dir: Path = _SHM_DIR) -> list[Path]:
+    """Where ``close`` keeps rows a full disk refused, in order: the unit's runtime directories
+    (``$RUNTIME_DIRECTORY``, RAM under systemd); outside systemd ``$XDG_RUNTIME_DIR/skynav``, or
+    else ``/dev/shm/skynav-<uid>`` (both RAM, private to this user); then the map's directory. A
+    RAM directory survives a restart of the process, not a reboot: the next start replays it."""
+    env = os.environ if environ is None else environ
+    runtime = [Path(p) for p in env.get("RUNTIME_DIRECTORY", "").split(":") if p]
+    if not runtime:
+        xdg = env.get("XDG_RUNTIME_DIR", "")
+        candidates = ([Path(xdg) / _USER_RUNTIME_NAME] if xdg and Path(xdg).is_dir() else [])
+        candidates.append(shm_dir / f"skynav-{os.geteuid()}")
+        for c in candidates:
+            if c.parent.is_dir() and (d := _private_dir(c)) is not None:
+                runtime = [d]
+                break
+    return [*runtime, map_dir]
 
 
 @dataclass(frozen=True)
@@ -421,6 +480,7 @@ class MapStore:
         if not p.parent.is_dir():
             raise MapStoreError(p, f"directory {os.fspath(p.parent)!r} does not exist")
         refuse_links(p)
+        _refuse_special_side_files(p)
         if not p.exists():
             if not create:
                 raise MapStoreError(p, "does not exist (and create=False)")

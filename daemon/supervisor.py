@@ -177,7 +177,7 @@ class Supervisor:
             except Exception:  # noqa: BLE001 - stop the rest whatever one part does
                 log.exception("stopping %s failed", c.name)
         if self.core is not None and not self.core.map_saved:
-            self.exit_code = exit_codes.RUNTIME_FAULT
+            self.exit_code = self.core.map_exit_code or exit_codes.RUNTIME_FAULT
         log.info("stopped")
 
 

@@ -91,32 +91,46 @@ def test_a_core_that_fails_on_every_frame_is_a_runtime_fault(tmp_path: Path) -> 
 
 
 @pytest.mark.slow
-def test_map_rows_the_full_disk_refused_at_shutdown_are_a_runtime_fault(tmp_path: Path) -> None:
-    """The map lives on a real, small filesystem that fills up while mapping; at the end rows are
-    not in the map file (journaled where there is room, else lost): not a success."""
+def test_map_rows_the_full_disk_refused_at_shutdown_are_journaled_in_ram_with_status_75(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The map lives on a real, small filesystem that fills up while mapping, and the daemon runs
+    outside systemd (no $RUNTIME_DIRECTORY): the rows the full disk refused at the end go to the
+    user's runtime directory (RAM), the exit status is 75 as docs/map-store.md says, and the next
+    open of the map replays them. (Before: no journal anywhere, the rows lost, exit status 1.)"""
 
     from map_testing import fill, tiny_tmpfs
+    from skynav.map_store import MapStore
 
+    monkeypatch.delenv("RUNTIME_DIRECTORY", raising=False)
+    xdg = tmp_path / "xdg"
+    xdg.mkdir(mode=0o700)
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(xdg))
     with tiny_tmpfs(tmp_path / "disk", "2M") as disk:
         rig = SimRig(SimConfig(seed=4, laps=1, side_m=15.0), tmp_path / "sim")
         cfg = simulated_config(config.from_dict({}), rig, disk)
         sup = Supervisor(cfg, duration_s=8.0, simulator=rig)
 
-        async def scenario() -> int:
+        async def scenario() -> tuple[int, object]:
             task = asyncio.create_task(sup.run())
             while sup.core is None or sup.core.steps < 5:
                 await asyncio.sleep(0.05)
-            fill(disk)  # the disk is full from now on
-            return await task
+            filler = fill(disk)  # the disk is full from now on
+            return await task, filler
 
         rig.start()
         try:
-            code = asyncio.run(scenario())
+            code, filler = asyncio.run(scenario())
         finally:
             rig.stop()
         result = sup.core.close_result if sup.core is not None else None
-    assert result is not None and not result.committed, result
-    assert code == exit_codes.RUNTIME_FAULT
+        assert result is not None and not result.committed, result
+        assert code == exit_codes.MAP_JOURNALED, result
+        assert result.journal is not None and result.journal.parent == xdg / "skynav"
+        filler.unlink()  # type: ignore[attr-defined]
+        with MapStore.open(cfg.map.path, vehicle=cfg.vehicle.name,
+                           spill_dirs=[xdg / "skynav", disk]) as store:
+            assert store.stats()["journal_rows_replayed"] > 0
+        assert not list((xdg / "skynav").glob("*.pending.json"))
 
 
 def test_a_stop_while_the_camera_searches_is_0_not_an_abort(tmp_path: Path) -> None:

@@ -795,3 +795,50 @@ def test_a_linked_state_directory_is_fine(tmp_path: Path) -> None:
         add_test_node(s, 0)
     check_nodes(path, 1)
     assert (real / "map.db").is_file()
+
+
+@pytest.mark.parametrize("side", ["wal", "shm"])
+def test_a_fifo_in_place_of_a_side_file_is_refused_without_blocking(tmp_path: Path,
+                                                                     side: str) -> None:
+    """A FIFO named like the map's -wal or -shm: SQLite would open it (and then block on it or
+    fall back to a read-only map without a word). The open refuses it with one line naming it,
+    at once, and leaves the map byte-identical."""
+    path = tmp_path / "map.db"
+    make_valid_map(path, n_nodes=10)
+    before = sha256(path)
+    os.mkfifo(f"{path}-{side}")
+    t0 = time.monotonic()
+    for create in (True, False):
+        with pytest.raises(MapStoreError, match=rf"map.db-{side} is a FIFO, not a regular file"):
+            MapStore.open(path, vehicle=VEHICLE, create=create)
+    assert time.monotonic() - t0 < 2.0
+    assert sha256(path) == before
+    Path(f"{path}-{side}").unlink()
+    with MapStore.open(path, vehicle=VEHICLE) as store:  # once removed, the map opens as it was
+        assert store.n_nodes == 10 and not store.degraded
+
+
+def test_the_shutdown_journal_goes_to_ram_outside_systemd(tmp_path: Path) -> None:
+    """Without $RUNTIME_DIRECTORY the journal goes to $XDG_RUNTIME_DIR/skynav, else to a private
+    directory in /dev/shm; a directory someone else could enter or that is a link is not used."""
+    map_dir = tmp_path / "state"
+    map_dir.mkdir()
+    unit = {"RUNTIME_DIRECTORY": "/run/skynav"}
+    assert map_store.default_spill_dirs(map_dir, unit) == [Path("/run/skynav"), map_dir]
+    xdg = tmp_path / "xdg"
+    xdg.mkdir(mode=0o700)
+    shm = tmp_path / "shm"
+    shm.mkdir()
+    got = map_store.default_spill_dirs(map_dir, {"XDG_RUNTIME_DIR": str(xdg)}, shm_dir=shm)
+    assert got == [xdg / "skynav", map_dir]
+    assert (xdg / "skynav").stat().st_mode & 0o777 == 0o700
+    got = map_store.default_spill_dirs(map_dir, {}, shm_dir=shm)
+    private = shm / f"skynav-{os.geteuid()}"
+    assert got == [private, map_dir] and private.stat().st_mode & 0o777 == 0o700
+    private.rmdir()
+    private.mkdir(mode=0o777)  # made by someone else, or too open: not used
+    private.chmod(0o777)
+    assert map_store.default_spill_dirs(map_dir, {}, shm_dir=shm) == [map_dir]
+    private.rmdir()
+    private.symlink_to(tmp_path)
+    assert map_store.default_spill_dirs(map_dir, {}, shm_dir=shm) == [map_dir]

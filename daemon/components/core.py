@@ -6,13 +6,11 @@ sets its ``map_snapshot`` callback).
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
-
 from ..component import Component
 from ..core.navigator import HeadingInput
 from ..core_runner import CoreRunner
 from ..heading_filter import HeadingFilter
+from ..map_store import default_spill_dirs
 from ..registry import BuildContext, register
 from ..time_source import TimeSource
 
@@ -28,17 +26,16 @@ def build(ctx: BuildContext) -> list[Component]:
         return HeadingInput(h, var, valid) if valid else HeadingInput()
 
     map_path = cfg.map.path  # the configuration joined a relative path to the state directory
-    # a journal of rows a full disk refused at shutdown: first where the unit gives a runtime
-    # directory (RAM: it survives a restart of the service, not a reboot), else beside the map
-    spill = [cfg.map.spill_dir] if cfg.map.spill_dir is not None else []
-    if not spill and os.environ.get("RUNTIME_DIRECTORY"):
-        spill = [Path(p) for p in os.environ["RUNTIME_DIRECTORY"].split(":") if p]
+    # a journal of rows a full disk refused at shutdown: the configured directory, else a RAM
+    # one (the unit's runtime directory; outside systemd this user's), then beside the map
+    spill = ([cfg.map.spill_dir, map_path.parent] if cfg.map.spill_dir is not None
+             else default_spill_dirs(map_path.parent))
     runner = CoreRunner(
         ctx.bus,
         cfg.model,
         map_path,
         cfg.vehicle.name,
-        spill_dirs=[*spill, map_path.parent],
+        spill_dirs=spill,
         max_pending_rows=cfg.map.max_pending_rows,
         heading_at=heading_at,
         unix_time=time_source.unix_time,
