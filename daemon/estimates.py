@@ -30,6 +30,7 @@ class Degraded(enum.IntFlag):
     TIME_UNTRUSTED = 1 << 12  # UTC stepped: no sun (and so no heading) until it is steady again
     RELOCALIZING = 1 << 13  # on a stored map, the rover has not yet recognised where it is
     ZENOH_DOWN = 1 << 14  # the Zenoh session could not be opened (a port taken): being retried
+    SENSOR_CLOCK = 1 << 15  # the skylight sensor's t_ms stopped: samples timed by their arrival
 
     def describe(self) -> str:
         """Short, stable, space-separated names for logs and status lines ("ok" when NONE)."""

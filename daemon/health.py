@@ -54,6 +54,8 @@ PROVIDES = {
     Degraded.TIME_UNTRUSTED: "no valid heading until the UTC time has been steady for a while",
     Degraded.RELOCALIZING: "heading; the position is unknown until a stored place is recognised",
     Degraded.ZENOH_DOWN: "MAVLink output only; the Zenoh session is retried with backoff",
+    Degraded.SENSOR_CLOCK: "heading; the sensor's readings are timed by their arrival (late by "
+    "the transport delay) until its clock runs again",
 }
 
 # Reading outcomes that another flag explains (SkyPipelineState.last_status).

@@ -16,7 +16,13 @@ method can separate from the offset). :class:`SensorClock` tracks that envelope:
   was taken (the sensor clock jumped ahead), samples that keep arriving more than ``max_delay_s``
   later than the model allows for longer than ``max_delay_s`` (the sensor clock lost time; a
   shorter late spell is a transport backlog and is mapped with the model), and a host gap without
-  samples all re-anchor the model; each is counted in :attr:`SensorClock.stats`.
+  samples all re-anchor the model; each is counted in :attr:`SensorClock.stats`;
+* a clock that stops (the same ``t_ms`` for longer than ``frozen_s`` of host time, while sentences
+  keep arriving: a firmware fault) is *frozen* (:attr:`SensorClock.frozen`, counted once per
+  episode in ``stats["frozen"]``): its samples are then timed by their arrival, an upper bound
+  that is late only by the transport delay, instead of all getting the instant the clock stopped
+  (which made every reading stale and the heading invalid). When ``t_ms`` moves again the model
+  is re-anchored (``stats["thawed"]``).
 
 Units: sensor time in milliseconds (int), host times in seconds (float, ``time.monotonic()``).
 """
@@ -53,6 +59,9 @@ class SensorClock:
         Host-time gap without samples after which the model is re-anchored (s).
     reorder_ms
         A backward step of the sensor clock up to this size (ms) is reordering, not a reset.
+    frozen_s
+        The same ``t_ms`` arriving for longer than this (host s) is a stopped clock. The sentences
+        of one reading share a ``t_ms``, so this must exceed the sensor's reading period.
     """
 
     def __init__(
@@ -65,12 +74,14 @@ class SensorClock:
         early_tolerance_s: float = 0.05,
         gap_s: float = 10.0,
         reorder_ms: int = 200,
+        frozen_s: float = 0.5,
     ) -> None:
         for name, value in (
             ("bin_s", bin_s),
             ("max_delay_s", max_delay_s),
             ("early_tolerance_s", early_tolerance_s),
             ("gap_s", gap_s),
+            ("frozen_s", frozen_s),
         ):
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} = {value!r} is invalid; accepted: a positive number")
@@ -84,9 +95,13 @@ class SensorClock:
         self.early_tolerance_s = float(early_tolerance_s)
         self.gap_s = float(gap_s)
         self.reorder_ms = int(reorder_ms)
+        self.frozen_s = float(frozen_s)
         self.stats: Counter[str] = Counter(
-            samples=0, resets=0, jumps_ahead=0, late=0, gaps=0, reordered=0, late_samples=0
+            samples=0, resets=0, jumps_ahead=0, late=0, gaps=0, reordered=0, late_samples=0,
+            frozen=0, thawed=0, frozen_samples=0,
         )
+        self.frozen = False
+        """True while the sensor clock stands still (samples are timed by their arrival)."""
         self._bins: deque[tuple[float, float]] = deque(maxlen=int(n_bins))
         self.drift = 0.0
         """Current drift estimate: d(offset)/d(sensor time), dimensionless (+1e-4 = host gains)."""
@@ -106,6 +121,7 @@ class SensorClock:
         self._cur_min: tuple[float, float] | None = None  # (sensor s, offset s) of the open bin
         self._floor = math.inf  # min over closed bins of (offset - drift * s)
         self._late_since = math.inf  # host time of the first of consecutive late samples
+        self._same_since = arrival  # host arrival of the first sample with the current raw t_ms
 
     def _close_bin(self) -> None:
         if self._cur_min is None:
@@ -144,7 +160,16 @@ class SensorClock:
             self._anchor(t_ms, t_arrival)
         else:
             step = (t_ms - self._last_raw) % _MODULUS
-            if step >= _HALF:  # the sensor clock went back
+            if step == 0 and t_arrival - self._same_since > self.frozen_s \
+                    and t_arrival - self._last_arrival <= self.gap_s:
+                return self._frozen_sample(t_arrival)
+            if step != 0:
+                self._same_since = t_arrival
+            if step != 0 and self.frozen:  # running again: where it stands now is a new epoch
+                self.frozen = False
+                self.stats["thawed"] += 1
+                self._anchor(t_ms, t_arrival)
+            elif step >= _HALF:  # the sensor clock went back
                 back = _MODULUS - step
                 if back <= self.reorder_ms:
                     # An older sample arriving late: map it with the model, do not move the clock.
@@ -193,6 +218,16 @@ class SensorClock:
         mapped = min(s + self._offset_at(s), t_arrival)
         self._last_mapped = mapped
         return mapped
+
+    def _frozen_sample(self, t_arrival: float) -> float:
+        """A sample of a stopped clock: timed by its arrival; the model is left as it was."""
+        if not self.frozen:
+            self.frozen = True
+            self.stats["frozen"] += 1
+        self.stats["frozen_samples"] += 1
+        self._last_arrival = t_arrival
+        self._last_mapped = t_arrival
+        return t_arrival
 
     @property
     def reanchors(self) -> int:

@@ -217,7 +217,15 @@ class SkylightSerialDriver(ReconnectingDevice):
                 return None
             options = self._units[s.unit]
         # Every accepted sentence feeds the clock, whatever becomes of its sample.
+        was_frozen = self.clock.frozen
         t_mono = self.clock.update(s.t_ms, t_arrival)
+        if self.clock.frozen != was_frozen:
+            if self.clock.frozen:
+                _LOG.warning("skylight: the sensor's clock stopped (t_ms %d for more than %.1f s); "
+                             "samples are timed by their arrival until it runs again", s.t_ms,
+                             self.clock.frozen_s)
+            else:
+                _LOG.warning("skylight: the sensor's clock runs again (t_ms %d)", s.t_ms)
         if isinstance(s, AopSentence):
             aop = math.radians(s.aop_deg)
             if aop <= -0.5 * math.pi:  # -90 deg is the same axis as +90 deg: keep (-pi/2, pi/2]

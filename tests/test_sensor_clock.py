@@ -160,3 +160,35 @@ def test_rejects_bad_parameters() -> None:
         SensorClock(n_bins=1)
     with pytest.raises(ValueError):
         SensorClock(max_drift=0.5)
+
+
+def test_a_stopped_clock_is_timed_by_arrival_flagged_and_re_anchored_when_it_runs() -> None:
+    """Readings at 10 Hz arriving 5 ms after they were taken; from t = 5 s the sensor's t_ms stands
+    still for 2 s while readings keep coming. After ``frozen_s`` every sample is timed by its
+    arrival (not by the instant the clock stopped), the clock says it is frozen, and when t_ms
+    moves again the mapping is the sensor's own once more."""
+    from skynav.components.skylight import SkylightComponent
+    from skynav.drivers.skylight_serial import SkylightSerialDriver
+    from skynav.estimates import Degraded
+
+    c = SensorClock(frozen_s=0.5)
+    mapped = []
+    for k in range(120):
+        t = 0.1 * k
+        t_ms = 100 * k if not 50 <= k < 70 else 5000
+        mapped.append((t, c.update(t_ms, t + 0.005), c.frozen))
+    frozen = [(t, m) for t, m, f in mapped if f]
+    assert frozen and min(t for t, _ in frozen) <= 5.65 and max(t for t, _ in frozen) == 6.9
+    assert all(m == t + 0.005 for t, m in frozen)  # the arrival
+    before = [m for t, m, f in mapped if 5.0 <= t < 5.5]
+    assert all(abs(m - 5.005) < 1e-9 for m in before)  # the first 0.5 s: the stopped instant
+    assert c.stats["frozen"] == 1 and c.stats["thawed"] == 1 and not c.frozen
+    for t, m, _ in mapped[75:]:
+        assert t <= m <= t + 0.005 + 1e-9
+
+    driver = SkylightSerialDriver("/dev/null-skylight", on_sample=lambda s: None)
+    part = SkylightComponent(driver)
+    driver.clock.frozen = True  # what update() sets; the component reads it
+    assert part.degraded(0.0) & Degraded.SENSOR_CLOCK
+    driver.clock.frozen = False
+    assert not part.degraded(0.0) & Degraded.SENSOR_CLOCK

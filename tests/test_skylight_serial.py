@@ -376,3 +376,64 @@ def test_saturation_counts_is_a_unit_option_of_the_configuration() -> None:
     with pytest.raises(ValueError, match="saturation_counts"):
         SkylightSerialDriver("/dev/null", units={0: {"saturation_counts": -1}},
                              on_sample=lambda s: None)
+
+
+def test_a_frozen_sensor_clock_keeps_the_heading_and_is_flagged(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """The sensor keeps sending readings at 10 Hz but its t_ms stops for 3 s, then runs again:
+    over a real pty, the real driver and the sky pipeline, the heading stays valid throughout
+    (sampled at 50 Hz, as the publisher does), every reading of the frozen spell still becomes a
+    fix, the driver says the clock stopped and ran again. (Before: the frozen readings all got the
+    instant the clock stopped, were stale, and the heading became invalid.)"""
+    from skynav.core.compass import CompassParams
+    from skynav.heading_filter import HeadingFilter
+    from skynav.sky_pipeline import SkyPipeline
+
+    mounts, reading = _rayleigh_units()
+    unix0 = 1_652_349_600.0
+
+    async def scenario() -> tuple[list[bool], dict, list[int]]:
+        sensor = FakeSensor(tmp_path / "skylight")
+        sensor.plug()
+        hf = HeadingFilter()
+        t_mono0 = time.monotonic()
+        sky = SkyPipeline(mounts, CompassParams(), hf, 39.26, 8.44,
+                          unix_time=lambda t: unix0 + (t - t_mono0))
+        driver = SkylightSerialDriver(str(tmp_path / "skylight"), on_sample=sky.on_sample,
+                                      stall_timeout_s=2.0)
+        await driver.start()
+        await wait_for(lambda: driver.counters["opens"] == 1)
+        valid: list[bool] = []
+        frozen_seen: list[int] = []
+        fixes_at: list[int] = []
+
+        async def sample_estimates(until: float) -> None:
+            while time.monotonic() < until:
+                valid.append(hf.estimate(time.monotonic())[2])
+                await asyncio.sleep(0.02)
+
+        for k in range(55):  # 5.5 s of readings; t_ms stands still from reading 15 to 44
+            t_ms = 100 * min(k, 15) if k < 45 else 100 * k
+            rows = reading(unix0 + 0.1 * k, 1.2)
+            sensor.write(b"".join(encode_pskya(t_ms, u, aop, dop, 0)
+                                  for u, (aop, dop, _) in enumerate(rows)))
+            if k >= 5:  # once the compass has confirmed its first fix
+                await sample_estimates(time.monotonic() + 0.1)
+            else:
+                await asyncio.sleep(0.1)
+            frozen_seen.append(int(getattr(driver.clock, "frozen", False)))
+            fixes_at.append(sky.counts["fixes_valid"])
+        stats = dict(driver.clock.stats)
+        await asyncio.wait_for(driver.stop(), 2.0)
+        sensor.unplug()
+        return valid, stats, fixes_at + frozen_seen
+
+    valid, stats, rest = asyncio.run(scenario())
+    fixes_at, frozen_seen = rest[:55], rest[55:]
+    assert len(valid) > 200 and all(valid), f"{valid.count(False)} of {len(valid)} invalid"
+    assert fixes_at[44] - fixes_at[20] >= 22  # (almost) every frozen reading is a fix
+    assert stats["frozen"] == 1 and stats["thawed"] == 1 and stats["frozen_samples"] >= 100
+    assert any(frozen_seen[20:45]) and not frozen_seen[-1]
+    messages = warnings_of(caplog)
+    assert any("clock stopped" in m for m in messages)
+    assert any("clock runs again" in m for m in messages)

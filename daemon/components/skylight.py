@@ -1,5 +1,6 @@
 """The skylight compass on its serial port (:mod:`skynav.drivers.skylight_serial`): samples to
-``POLARIZATION``. What its absence degrades: NO_SENSOR (the heading then coasts on the gyro)."""
+``POLARIZATION``. What its absence degrades: NO_SENSOR (the heading then coasts on the gyro); a
+sensor clock that stopped: SENSOR_CLOCK (its samples are timed by their arrival)."""
 
 from __future__ import annotations
 
@@ -37,4 +38,17 @@ def build(ctx: BuildContext) -> list[Component]:
     if ctx.cfg.skylight.source == "none":
         return [Absent("skylight", Degraded.NO_SENSOR)]
     driver = _driver(ctx.cfg, ctx.bus[POLARIZATION].publish)
-    return [DeviceComponent(driver, Degraded.NO_SENSOR)]
+    return [SkylightComponent(driver)]
+
+
+class SkylightComponent(DeviceComponent):
+    """The sensor: NO_SENSOR while it does not deliver, SENSOR_CLOCK while its clock stands."""
+
+    def __init__(self, driver: Any) -> None:
+        super().__init__(driver, Degraded.NO_SENSOR)
+
+    def degraded(self, now: float) -> Degraded:
+        d = super().degraded(now)
+        if self.device.clock.frozen:
+            d |= Degraded.SENSOR_CLOCK
+        return d
