@@ -298,6 +298,9 @@ def build_parser() -> argparse.ArgumentParser:
     from .unit_dropin import add_subcommand as add_unit_dropin
 
     add_unit_dropin(sub)  # skynav unit-dropin: the sandbox drop-in for a configuration
+    from .keygen import add_subcommand as add_keygen
+
+    add_keygen(sub)  # skynav keygen: a new signing key (install step)
     for command in sub.choices.values():  # before or after the command: both work
         _add_logging_options(command)
     return p

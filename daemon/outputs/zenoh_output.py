@@ -408,6 +408,10 @@ class ZenohOutput:
             raise ZenohOutputError(str(exc)) from None
         for warning in self.session_config.exposure():
             log.warning("%s", warning)
+        if self._signing_key is None:
+            log.warning("zenoh: samples are not signed (zenoh.signing_key is empty): a consumer "
+                        "cannot tell them from a local process's forgeries; `skynav keygen "
+                        "/etc/skynav/zenoh.key --group skynav` makes a key (docs/security.md)")
         timeout_s = self.session_config.open_timeout_s
         session = _open_bounded(config, timeout_s + _OPEN_GRACE_S)
         self._session = session

@@ -108,22 +108,6 @@ _COUNTERS = (
 )
 
 
-def _packet_spans(data: bytes, headers: list[PacketHeader]) -> tuple[list[int], list[int]]:
-    """Offsets and sizes (bytes) of the packets :func:`scan_headers` found in ``data``."""
-    offsets, sizes = [], []
-    i = 0
-    for _ in headers:
-        if data[i] == mavlink.PROTOCOL_MARKER_V2:
-            size = 12 + data[i + 1] + (mavlink.MAVLINK_SIGNATURE_BLOCK_LEN
-                                       if data[i + 2] & mavlink.MAVLINK_IFLAG_SIGNED else 0)
-        else:
-            size = 8 + data[i + 1]
-        offsets.append(i)
-        sizes.append(size)
-        i += size
-    return offsets, sizes
-
-
 def _reset_parser(mav: Any) -> None:
     """Discard a partial packet from a pymavlink parser."""
     mav.buf = bytearray()
@@ -584,32 +568,36 @@ class MavlinkLink(ReconnectingDevice):
         if tr is not None and tr.locked and tr.peer is not None and addr != tr.peer:
             self._count(headers, "foreign_address")  # defensive: a connected socket filters
             return
-        wanted = [self._wanted(h) for h in headers]
-        if not any(wanted):
+        if len(headers) == 1:
+            if self._wanted(headers[0]):
+                self._parse_packets(data, t, addr)
+            else:
+                self._count_unwanted(headers[0])
+            return
+        wanted = self._wanted_of(headers)
+        if not wanted:
             for h in headers:
                 self._count_unwanted(h)
             return
-        if len(headers) == 1:
-            self._parse_packets(data, t, addr)
-            return
         # Packed: parse each used packet on its own, the newest of each state message only, at
         # most MAX_PARSED_PER_DATAGRAM, and stop when the wake-up's budget is spent.
-        newest = {h.msgid: i for i, h in enumerate(headers) if wanted[i]
-                  and h.msgid in STATE_MESSAGES}
-        parsed = 0
-        for i, (h, off, size) in enumerate(zip(headers, *_packet_spans(data, headers),
-                                               strict=True)):
-            if not wanted[i]:
-                self._count_unwanted(h)
-            elif h.msgid in STATE_MESSAGES and newest[h.msgid] != i:
-                self.traffic["received"] += 1
-                self.traffic["superseded"] += 1
-            elif parsed >= MAX_PARSED_PER_DATAGRAM or self._budget_spent():
-                self.traffic["received"] += 1
-                self.traffic["over_budget"] += 1
-            else:
-                parsed += 1
-                self._parse_packets(data[off:off + size], t, addr)
+        if len(wanted) < len(headers):
+            chosen = set(wanted)
+            for i, h in enumerate(headers):
+                if i not in chosen:
+                    self._count_unwanted(h)
+        newest = {headers[i].msgid: i for i in wanted if headers[i].msgid in STATE_MESSAGES}
+        picks = [i for i in wanted
+                 if headers[i].msgid not in STATE_MESSAGES or newest[headers[i].msgid] == i]
+        self.traffic["received"] += len(wanted) - len(picks)
+        self.traffic["superseded"] += len(wanted) - len(picks)
+        for k, i in enumerate(picks):
+            if k >= MAX_PARSED_PER_DATAGRAM or self._budget_spent():
+                self.traffic["received"] += len(picks) - k
+                self.traffic["over_budget"] += len(picks) - k
+                return
+            h = headers[i]
+            self._parse_packets(data[h.offset:h.offset + h.size], t, addr)
 
     def _parse_packets(self, data: bytes, t: float, addr: object) -> None:
         """Parse whole packets with pymavlink and dispatch them (one unit of the parse budget
@@ -621,6 +609,14 @@ class MavlinkLink(ReconnectingDevice):
             _reset_parser(self._mav)
         for msg in messages:
             self._dispatch(msg, t, addr)
+
+    def _wanted_of(self, headers: list[PacketHeader]) -> list[int]:
+        """Indices of the packets the daemon uses (:meth:`_wanted`, without a call per packet)."""
+        if not self._autopilot_known:
+            return [i for i, h in enumerate(headers) if self._wanted(h)]
+        system = self._autopilot_system
+        return [i for i, h in enumerate(headers) if h.component == AUTOPILOT_COMPONENT
+                and h.system == system and h.msgid in USED_MESSAGES]
 
     def _wanted(self, h: PacketHeader) -> bool:
         if h.component != AUTOPILOT_COMPONENT:

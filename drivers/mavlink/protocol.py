@@ -53,20 +53,24 @@ _SIGNATURE_LEN = mavlink.MAVLINK_SIGNATURE_BLOCK_LEN
 
 
 class PacketHeader(NamedTuple):
-    """The routing fields of one packet, read from its header (not checked: no CRC yet)."""
+    """The routing fields of one packet, read from its header (not checked: no CRC yet), and where
+    the packet lies in its datagram (``offset``, ``size`` in bytes)."""
 
     msgid: int
     system: int
     component: int
     signed: bool
+    offset: int = 0
+    size: int = 0
 
 
 def scan_headers(data: bytes) -> list[PacketHeader] | None:
     """Headers of the packets a UDP datagram holds, or None when the datagram is not a sequence of
-    whole MAVLink packets (junk, truncation). A few index operations per packet: the cheap test
-    that lets the link drop foreign or unneeded traffic before pymavlink checks CRCs and unpacks
-    payloads (about 20 us a packet)."""
+    whole MAVLink packets (junk, truncation). A few index operations per packet (about 1 us): the
+    cheap test that lets the link drop foreign or unneeded traffic before pymavlink checks CRCs
+    and unpacks payloads (about 20 us a packet)."""
     out: list[PacketHeader] = []
+    make = tuple.__new__  # a NamedTuple's own constructor costs twice as much
     i, n = 0, len(data)
     while i < n:
         magic = data[i]
@@ -76,17 +80,18 @@ def scan_headers(data: bytes) -> list[PacketHeader] | None:
             length, incompat = data[i + 1], data[i + 2]
             signed = bool(incompat & _SIGNED)
             size = 12 + length + (_SIGNATURE_LEN if signed else 0)
-            msgid = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
-            header = PacketHeader(msgid, data[i + 5], data[i + 6], signed)
+            if i + size > n:
+                return None
+            out.append(make(PacketHeader, (data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16),
+                                           data[i + 5], data[i + 6], signed, i, size)))
         elif magic == _V1:
             if i + 6 > n:
                 return None
             size = 8 + data[i + 1]
-            header = PacketHeader(data[i + 5], data[i + 3], data[i + 4], False)
+            if i + size > n:
+                return None
+            out.append(make(PacketHeader, (data[i + 5], data[i + 3], data[i + 4], False, i, size)))
         else:
             return None
-        if i + size > n:
-            return None
-        out.append(header)
         i += size
     return out
