@@ -317,8 +317,9 @@ def _run_mode(mode: str, seconds: float, key_path: str | None) -> None:
           f"matching socket {result['no_socket']}, receive buffer full {result['kernel_drops']}; "
           f"link read {lk['datagrams']} datagrams: "
           f"ignored unparsed {lk['ignored_type']}, foreign {lk['foreign']}, bad {lk['bad']}, "
-          f"used {lk['used']}, superseded in a packed datagram {lk['superseded']}, over the read "
-          f"budget {lk['over_budget']}, bad signature {lk['signature_rejected']}; read pauses "
+          f"used {lk['used']}, superseded in a packed datagram {lk.get('superseded', 0)}, over "
+          f"the read budget {lk.get('over_budget', 0)}, bad signature {lk['signature_rejected']}; "
+          f"read pauses "
           f"{lk['read_pauses']}")
     print(f"process CPU {result['cpu']:.2f} cores; RSS growth {result['rss_growth_kb']} kB")
 
