@@ -86,7 +86,7 @@ def heading_conditions(
     stale = not sky.fix_age_s <= sky_timeout_s  # also inf / nan: no valid fix yet
     if sensor_ok and not explained and (status not in _NOT_SKY or stale):
         d |= Degraded.NO_SKY
-    if not sky.attitude_age_s <= attitude_timeout_s:
+    if not sky.attitude_age_s <= attitude_timeout_s or sky.tilt_untrusted:
         d |= Degraded.NO_ATTITUDE
     if not heading.gyro_trusted:
         d |= Degraded.GYRO_DISTRUSTED

@@ -57,6 +57,18 @@ _STATUS_SATURATED = 1
 _STATUS_DARK = 2
 # An attitude angle at or beyond this is not a rover's (and not Z-Y-X Euler's pitch range).
 _MAX_TILT_RAD = 0.5 * math.pi
+# A roll or pitch that jumps between consecutive attitude samples by more than a rover tilts
+# (_TILT_JITTER_RAD plus _MAX_TILT_RATE_RPS times their interval), _TILT_JUMPS times within
+# _TILT_JUMP_WINDOW_S, is two sources interleaved on one stream (ATTITUDE forged from the
+# autopilot's address): the tilt is then unknown for _TILT_SUSPECT_HOLD_S after the last jump, as
+# when the attitude is missing (level, with the unknown-tilt variance). A forged tilt taken at its
+# word turns into a heading error the fix's variance does not cover (10 deg for a 4 deg tilt).
+_TILT_JITTER_RAD = math.radians(0.5)
+_MAX_TILT_RATE_RPS = 2.0
+_MIN_TILT_INTERVAL_S = 0.02
+_TILT_JUMPS = 3
+_TILT_JUMP_WINDOW_S = 1.0
+_TILT_SUSPECT_HOLD_S = 5.0
 
 
 # A raw unit whose pair sums disagree, |(I0 + I90) - (I45 + I135)| > this x S0, is not used: healthy
@@ -122,6 +134,8 @@ class SkyPipelineState:
     seconds since the last *valid* fix (inf before the first); ``reading_age_s``: since the last
     reading of any outcome. ``attitude_age_s``: since the newest usable attitude (inf: none).
     ``sensor_fault``: the sensor keeps flagging its samples (see the module docstring).
+    ``tilt_untrusted``: the attitude stream looks like two interleaved sources (its tilt jumps back
+    and forth, or the heading filter found its rate inconsistent): the tilt is taken as unknown.
     """
 
     t: float
@@ -132,6 +146,7 @@ class SkyPipelineState:
     sensor_fault: bool
     have_time: bool
     have_position: bool
+    tilt_untrusted: bool = False
 
 
 class SkyPipeline:
@@ -187,6 +202,8 @@ class SkyPipeline:
         self.max_age_s = max_age_s
         self.unknown_tilt_sigma_rad = math.radians(5.0)
         self._flags: deque[tuple[float, bool]] = deque()  # (t_mono, flagged) of recent samples
+        self._tilt_jumps: deque[float] = deque()  # t_mono of recent implausible tilt jumps
+        self._tilt_suspect_until = -math.inf
         self.counts = {
             "readings": 0,
             "fixes_valid": 0,
@@ -200,6 +217,8 @@ class SkyPipeline:
             "fault_other": 0,
             "readings_all_flagged": 0,
             "attitude_invalid": 0,
+            "attitude_tilt_jumps": 0,
+            "readings_tilt_untrusted": 0,
         }
 
     # ------------------------------------------------------------------ context
@@ -231,7 +250,15 @@ class SkyPipeline:
             sensor_fault=flagged >= FAULT_MIN_SAMPLES and flagged >= FAULT_MIN_SHARE * n,
             have_time=math.isfinite(self.unix_time(t)),
             have_position=math.isfinite(lat) and math.isfinite(lon),
+            tilt_untrusted=self._tilt_untrusted(t),
         )
+
+    def _tilt_untrusted(self, t: float) -> bool:
+        """Whether the attitude's roll and pitch cannot be believed at t (see the constants)."""
+        if t < self._tilt_suspect_until:
+            return True
+        hf = self.filter
+        return not hf.gyro_trusted and hf.state().distrust_reason == "inconsistent_rate"
 
     def _prune_flags(self, now: float) -> None:
         flags = self._flags
@@ -318,6 +345,9 @@ class SkyPipeline:
             return
         att = self.attitude
         tilt_known = att is not None and t - att.t_mono <= self.attitude_max_age_s
+        if tilt_known and self._tilt_untrusted(t):
+            tilt_known = False
+            self.counts["readings_tilt_untrusted"] += 1
         # without a fresh attitude the sensor is taken as level, and the fix's variance grows by
         # what an unknown tilt of up to `unknown_tilt_sigma_rad` does to the heading (order 1:1 at
         # a mid-height sun), so an autopilot loss never makes a falsely confident heading
@@ -347,12 +377,28 @@ class SkyPipeline:
         if self.on_fix is not None:
             self.on_fix(fix, t)
 
+    def _judge_tilt_step(self, prev: AttitudeSample | None, a: AttitudeSample) -> None:
+        if prev is None or not a.t_mono > prev.t_mono:
+            return
+        dt = max(a.t_mono - prev.t_mono, _MIN_TILT_INTERVAL_S)
+        step = max(abs(a.roll - prev.roll), abs(a.pitch - prev.pitch))
+        if step <= _TILT_JITTER_RAD + _MAX_TILT_RATE_RPS * dt:
+            return
+        self.counts["attitude_tilt_jumps"] += 1
+        jumps = self._tilt_jumps
+        jumps.append(a.t_mono)
+        while jumps and a.t_mono - jumps[0] > _TILT_JUMP_WINDOW_S:
+            jumps.popleft()
+        if len(jumps) >= _TILT_JUMPS:
+            self._tilt_suspect_until = a.t_mono + _TILT_SUSPECT_HOLD_S
+
     def on_attitude(self, a: AttitudeSample) -> None:
         """An attitude sample: its roll and pitch tilt the next readings, its rates go to the
         heading filter. One whose roll or pitch is not finite or not a rover's is not used for
         the tilt (counted in ``attitude_invalid``)."""
         if (math.isfinite(a.roll) and math.isfinite(a.pitch) and math.isfinite(a.t_mono)
                 and abs(a.roll) < _MAX_TILT_RAD and abs(a.pitch) < _MAX_TILT_RAD):
+            self._judge_tilt_step(self.attitude, a)
             self.attitude = a
         else:
             self.counts["attitude_invalid"] += 1

@@ -226,3 +226,54 @@ def test_only_a_valid_fix_refreshes_the_fix_time_sun_near_zenith():
     assert st.reading_age_s == pytest.approx(0.1)
     assert st.fix_age_s == math.inf  # no valid fix ever
     assert not sky.filter.has_fix
+
+
+# ----------------------------------------------------------------------------- forged tilt
+
+
+def _tilted_reading(sky: Sky, t: float, heading: float, roll: float, pitch: float) -> None:
+    """One reading of every unit of a sensor tilted by (roll, pitch), at time t."""
+    sky.now = t
+    az, alt = sun_position(UNIX0 + t, LAT, LON)
+    sun, c_bn = sun_vector_ned(az, alt), body_to_nav(roll, pitch, heading)
+    for k in range(len(MOUNTS)):
+        ch = rayleigh_channels(sun, c_bn, sky.d[k], sky.r1[k], sky.r2[k], 4000.0, 0.6)
+        sky.pipe.on_sample(PolarizationSample(t, round(t * 1000), k, math.nan, math.nan, 0,
+                                              tuple(float(x) for x in ch)))  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("forged", [True, False])
+def test_a_tilt_that_jumps_back_and_forth_is_not_believed(forged: bool) -> None:
+    """The vehicle stands tilted (roll 5 deg, pitch -4 deg) facing 2.0 rad; its attitude arrives at
+    20 Hz. A forger interleaves ATTITUDE at 100 Hz with zero roll and pitch and the true (zero)
+    rate, so that only the tilt betrays it. The tilt is then taken as unknown (level, with the
+    unknown-tilt variance) and no valid estimate lies outside 3 sigma (before: the forged level
+    tilt was believed, a heading error of several sigma). Without the forger nothing changes."""
+    roll, pitch, heading = math.radians(5.0), math.radians(-4.0), 2.0
+    sky = Sky()
+    z = []
+    events = [(k / 20.0, "genuine") for k in range(200)]
+    events += [(k / 100.0 + 0.0031, "forged") for k in range(300, 1000)] if forged else []
+    events += [(k / 10.0 + 0.005, "reading") for k in range(100)]
+    events += [(k / 50.0 + 0.007, "estimate") for k in range(100, 500)]
+    for t, kind in sorted(events):
+        sky.now = t
+        if kind == "genuine":
+            sky.pipe.on_attitude(AttitudeSample(t, roll, pitch, math.nan, 0.0, 0.0, 0.0, "ap"))
+        elif kind == "forged":
+            sky.pipe.on_attitude(AttitudeSample(t, 0.0, 0.0, math.nan, 0.0, 0.0, 0.0, "ap"))
+        elif kind == "reading":
+            _tilted_reading(sky, t, heading, roll, pitch)
+        else:
+            h, var, valid, _ = sky.filter.estimate(t)
+            if valid and t >= 3.5:  # from half a second into the forgery
+                z.append(ang_err(h, heading) / math.sqrt(var))
+    assert len(z) > 300
+    if forged:
+        assert max(z) <= 3.0, f"{sum(x > 3.0 for x in z)} of {len(z)} beyond 3 sigma"
+        assert sky.pipe.state(10.0).tilt_untrusted
+        assert sky.pipe.counts["readings_tilt_untrusted"] >= 60
+    else:
+        assert not sky.pipe.state(10.0).tilt_untrusted
+        assert sky.pipe.counts["attitude_tilt_jumps"] == 0
+        assert max(z) <= 3.0 and np.median(z) < 1.0

@@ -320,6 +320,60 @@ def test_autopilot_utc_jump(run: HilRun) -> None:
     assert any("no_fix" in m for m in modes)
 
 
+def test_forged_attitude_from_the_autopilots_address(run: HilRun) -> None:
+    """Unsigned ATTITUDE forged from the autopilot's own socket (what a compromised
+    mavlink-router or a spoofed source looks like) for 10 s: zero roll and pitch and a false yaw
+    rate at 100 Hz, between the genuine 20 Hz samples. At most 1 % of the headings sent as fusable
+    during the forgery may lie outside their declared 3 sigma (the issue: 37 of 400), and the
+    output keeps its rate."""
+    import threading
+
+    from pymavlink import mavutil
+
+    healthy_first(run)
+    fa = run.rig.fake_autopilot
+    mav = mavutil.mavlink
+    forger = mav.MAVLink(None, srcSystem=fa.system_id, srcComponent=1)
+    stop = threading.Event()
+    sent = [0]
+
+    def forge() -> None:
+        t_next = time.monotonic()
+        while not stop.is_set():
+            t_next += 0.01
+            yaw_rate = 0.4 if int(time.monotonic()) % 4 < 2 else -0.4  # a turn that is not there
+            buf = mav.MAVLink_attitude_message(0, 0.0, 0.0, 0.0, 0.0, 0.0, yaw_rate).pack(forger)
+            forger.seq = (forger.seq + 1) % 256
+            fa.conn.write(buf)  # the autopilot's own socket, to the daemon's address
+            sent[0] += 1
+            time.sleep(max(0.0, t_next - time.monotonic()))
+
+    t_on = time.monotonic()
+    thread = threading.Thread(target=forge, daemon=True)
+    thread.start()
+    try:
+        time.sleep(10.0)
+    finally:
+        stop.set()
+        thread.join(2.0)
+    t_off = time.monotonic()
+    err = run.heading_errors_deg(t_on, t_off)
+    sig = run.yaw_sigma_deg(t_on, t_off)
+    modes = {d.describe() for d in run.modes_between(t_on, t_off)}
+    rate = run.odometry_rate_hz(t_on, t_off)
+    outside = int(np.sum(err > 3.0 * sig)) if err.size else 0
+    print(
+        f"\n[forged attitude] {sent[0]} forged ATTITUDE in 10 s; {err.size} ODOMETRY at "
+        f"{rate:.1f} Hz; error p95 {percentile(err, 95) if err.size else math.nan:.2f} deg, max "
+        f"{err.max() if err.size else math.nan:.2f} deg; {outside} outside 3 sigma; modes "
+        f"{sorted(modes)}"
+    )
+    assert run.daemon.alive()
+    assert any("gyro_distrusted" in m for m in modes)
+    assert err.size == 0 or outside <= 0.01 * err.size
+    healthy_first(run)  # the gyro is trusted again once the forgery stops
+
+
 # --------------------------------------------------------------------------------------- SIGKILL
 def test_sigkill_and_restart_keeps_reported_nodes(tmp_path: Path) -> None:
     with HilRun(tmp_path, sim_config(), numba_cache(), frames_wall_s=90.0) as r:
