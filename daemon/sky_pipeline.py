@@ -63,8 +63,11 @@ _MAX_TILT_RAD = 0.5 * math.pi
 # autopilot's address): the tilt is then unknown for _TILT_SUSPECT_HOLD_S after the last jump, as
 # when the attitude is missing (level, with the unknown-tilt variance). A forged tilt taken at its
 # word turns into a heading error the fix's variance does not cover (10 deg for a 4 deg tilt).
-_TILT_JITTER_RAD = math.radians(0.5)
-_MAX_TILT_RATE_RPS = 2.0
+# A rover that really rocks that fast (a wheel off a rock, back and forth) costs only accuracy:
+# 5 s of fixes with the unknown-tilt variance. (A yaw rate the heading filter found inconsistent
+# is not used here: a noisy gyro does not make its roll and pitch wrong.)
+_TILT_JITTER_RAD = math.radians(0.3)
+_MAX_TILT_RATE_RPS = 1.0
 _MIN_TILT_INTERVAL_S = 0.02
 _TILT_JUMPS = 3
 _TILT_JUMP_WINDOW_S = 1.0
@@ -135,7 +138,7 @@ class SkyPipelineState:
     reading of any outcome. ``attitude_age_s``: since the newest usable attitude (inf: none).
     ``sensor_fault``: the sensor keeps flagging its samples (see the module docstring).
     ``tilt_untrusted``: the attitude stream looks like two interleaved sources (its tilt jumps back
-    and forth, or the heading filter found its rate inconsistent): the tilt is taken as unknown.
+    and forth): the tilt is taken as unknown.
     """
 
     t: float
@@ -255,10 +258,7 @@ class SkyPipeline:
 
     def _tilt_untrusted(self, t: float) -> bool:
         """Whether the attitude's roll and pitch cannot be believed at t (see the constants)."""
-        if t < self._tilt_suspect_until:
-            return True
-        hf = self.filter
-        return not hf.gyro_trusted and hf.state().distrust_reason == "inconsistent_rate"
+        return t < self._tilt_suspect_until
 
     def _prune_flags(self, now: float) -> None:
         flags = self._flags
