@@ -53,6 +53,9 @@ PROVIDES = {
     Degraded.SENSOR_FAULT: "no heading from the readings the sensor flags as faulty",
     Degraded.TIME_UNTRUSTED: "no valid heading until the UTC time has been steady for a while",
     Degraded.RELOCALIZING: "heading; the position is unknown until a stored place is recognised",
+    Degraded.ZENOH_DOWN: "MAVLink output only; the Zenoh session is retried with backoff",
+    Degraded.SENSOR_CLOCK: "heading; the sensor's readings are timed by their arrival (late by "
+    "the transport delay) until its clock runs again",
 }
 
 # Reading outcomes that another flag explains (SkyPipelineState.last_status).
@@ -83,7 +86,7 @@ def heading_conditions(
     stale = not sky.fix_age_s <= sky_timeout_s  # also inf / nan: no valid fix yet
     if sensor_ok and not explained and (status not in _NOT_SKY or stale):
         d |= Degraded.NO_SKY
-    if not sky.attitude_age_s <= attitude_timeout_s:
+    if not sky.attitude_age_s <= attitude_timeout_s or sky.tilt_untrusted:
         d |= Degraded.NO_ATTITUDE
     if not heading.gyro_trusted:
         d |= Degraded.GYRO_DISTRUSTED
