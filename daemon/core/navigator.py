@@ -16,9 +16,12 @@ heading is given once at reset).
 
 Relocalization: after :meth:`Navigator.load_map` the rover is *lost* (``localized`` False): its
 position is dead-reckoned from an arbitrary origin and every heading-gated node is a candidate.
-The first recognised place relocalizes it (``node_event`` "relocalized"); from then on the
-position uncertainty grows with the distance travelled since the last recognised place and, while
-it is small, gates the candidates (and the work) to the nodes near the dead-reckoned pose.
+The first recognised place relocalizes it (``node_event`` "relocalized"), or a place that wins
+several frames in a row while moving with the rover's own dead reckoning (``_track_confirms``);
+from then on the position uncertainty grows with the distance travelled since the last recognised
+place and, while it is small, gates the candidates (and the work) to the nodes near the
+dead-reckoned pose. The rover's own nodes are candidates only where its odometry allows it to be
+back at them (the loop-closure geometry check, ``sequence._gate_candidates``).
 
 Pure computation: no I/O, no clocks. Stage timings are measured only when the caller passes a
 ``timer`` (a callable returning seconds, e.g. ``time.perf_counter``), so the core itself never
