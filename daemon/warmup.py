@@ -24,9 +24,11 @@ import math
 import os
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
+from typing import IO
 
 import numpy as np
 from numba.core import event
@@ -179,6 +181,33 @@ PARTS: dict[str, Callable[[], None]] = {
 _WORKER_PLAN = (("grid_cells", "head_direction", "navigator"), ("descriptors", "compass"))
 
 
+PROGRESS_TAG = "skynav-warmup-part"  # a worker's stdout line: TAG PART SECONDS, as a part finishes
+
+
+class _Progress:
+    """Logs each part as a worker reports it finished: which part, how long, how many of all."""
+
+    def __init__(self, total: int) -> None:
+        self.total = total
+        self.done = 0
+        self._lock = threading.Lock()  # one reader thread per worker
+
+    def follow(self, pipe: IO[bytes]) -> None:
+        """Read a worker's stdout to its end, logging every progress line in it."""
+        for raw in pipe:
+            fields = raw.decode(errors="replace").split()
+            if len(fields) != 3 or fields[0] != PROGRESS_TAG:
+                continue  # anything else a library prints
+            try:
+                seconds = float(fields[2])
+            except ValueError:
+                continue
+            with self._lock:
+                self.done += 1
+                log.info("compiled %s in %.1f s (%d of %d)", fields[1], seconds, self.done,
+                         self.total)
+
+
 def exercise(parts: Iterable[str] = PARTS) -> float:
     """Run the named parts in this process (compiling or loading from the cache); seconds taken."""
     t0 = time.perf_counter()
@@ -243,24 +272,44 @@ def ensure_compiled(jobs: int | None = None, timeout_s: float = 1800.0) -> float
     procs = [
         subprocess.Popen(
             [sys.executable, "-m", "skynav.warmup", *plan],
-            stdout=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             env=dict(os.environ),
         )
         for plan in plans
     ]
+    progress = _Progress(sum(len(plan) for plan in plans))
+    # a reader per pipe: the workers' progress is logged as each part finishes, and neither
+    # worker can block on a full pipe while the other is waited for
+    readers = [threading.Thread(target=progress.follow, args=(p.stdout,), daemon=True)
+               for p in procs]
+    errors: list[bytes] = [b""] * len(procs)
+
+    def read_stderr(i: int) -> None:
+        errors[i] = procs[i].stderr.read()
+
+    readers += [threading.Thread(target=read_stderr, args=(i,), daemon=True)
+                for i in range(len(procs))]
+    for r in readers:
+        r.start()
     failures = []
-    for p in procs:
+    for i, p in enumerate(procs):
         try:
-            _, err = p.communicate(timeout=timeout_s)
+            p.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
             p.kill()
-            _, err = p.communicate()
+            p.wait()
             failures.append(f"compilation did not finish within {timeout_s:.0f} s")
             continue
         if p.returncode != 0:
-            lines = err.decode(errors="replace").strip().splitlines()
+            readers[len(procs) + i].join()  # the pipe ends with the worker
+            lines = errors[i].decode(errors="replace").strip().splitlines()
             failures.append(lines[-1] if lines else f"exit status {p.returncode}")
+    for r in readers:
+        r.join()
+    for p in procs:
+        p.stdout.close()
+        p.stderr.close()
     if failures:
         raise RuntimeError("compiling the navigation core failed: " + "; ".join(failures))
     took = time.perf_counter() - t0
@@ -295,7 +344,9 @@ def main(argv: list[str]) -> int:
     if unknown:
         print(f"unknown warm-up part(s) {unknown}; known: {sorted(PARTS)}", file=sys.stderr)
         return 2
-    exercise(argv or PARTS)
+    for name in argv or PARTS:
+        took = exercise((name,))
+        print(f"{PROGRESS_TAG} {name} {took:.3f}", flush=True)  # read by _Progress
     return 0
 
 

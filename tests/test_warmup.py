@@ -46,6 +46,35 @@ def test_a_failing_worker_is_one_error_and_leaves_no_marker(tmp_path: Path, monk
 
 
 
+def test_the_warm_up_logs_each_part_as_it_finishes(tmp_path: Path, monkeypatch, caplog) -> None:
+    """One line per part, from both workers, as it finishes: which part, how long, how many of
+    all (a cold compile shows progress). Starts from a copy of this machine's compiled core
+    without its marker, so the workers run every part but load rather than compile."""
+    import re
+    import shutil
+
+    from skynav.numba_cache import numba_cache_tag, user_cache_base
+
+    warm = user_cache_base() / numba_cache_tag()
+    cache = tmp_path / "cache"
+    if warm.is_dir():
+        shutil.copytree(warm, cache, ignore=shutil.ignore_patterns(warmup.MARKER))
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(cache))
+    with caplog.at_level(logging.INFO, logger="skynav.warmup"):
+        took = warmup.ensure_compiled(jobs=2)
+    assert took > 0.0
+    line = re.compile(r"compiled (\w+) in (\d+\.\d) s \((\d) of (\d)\)$")
+    found = [m for r in caplog.records if (m := line.match(r.getMessage()))]
+    assert sorted(m[1] for m in found) == sorted(warmup.PARTS)
+    assert [int(m[3]) for m in found] == list(range(1, len(warmup.PARTS) + 1))
+    assert {int(m[4]) for m in found} == {len(warmup.PARTS)}
+    assert all(float(m[2]) <= took + 0.1 for m in found)
+    # each worker's parts are logged in the order it runs them
+    order = [m[1] for m in found]
+    for plan in warmup._WORKER_PLAN:
+        assert [p for p in order if p in plan] == list(plan)
+
+
 def test_the_worker_plan_runs_every_part_once() -> None:
     # a part left out of the plan would be compiled in the daemon's own process after the
     # workers, serially, on every cold start; a part listed twice would compile twice
