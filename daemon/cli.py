@@ -29,6 +29,7 @@ from . import config as config_mod
 from .config import ConfigError
 from .core.params import TEMPLATE_KINDS  # not core.descriptors: no numba before the cache choice
 from .numba_cache import choose_numba_cache
+from .status_line import StatusLine
 
 
 class _JsonFormatter(logging.Formatter):
@@ -144,14 +145,18 @@ def cmd_run(args: argparse.Namespace) -> int:
         from skynav.hil.simulate import run_simulated  # the one seam into the simulators
 
         out = Path(args.out)
-        status = _StatusLine(sys.stderr) if sys.stderr.isatty() or args.status_line else None
-        seed = cfg.simulation.seed if args.seed is None else int(args.seed)
-        summary = asyncio.run(
-            run_simulated(cfg, out, args.duration, seed, on_status=status,
-                          sessions=getattr(args, "sessions", 1))
-        )
+        status = StatusLine(sys.stderr) if sys.stderr.isatty() or args.status_line else None
         if status is not None:
-            status.done()
+            status.attach()  # log records erase and redraw it on a terminal
+        seed = cfg.simulation.seed if args.seed is None else int(args.seed)
+        try:
+            summary = asyncio.run(
+                run_simulated(cfg, out, args.duration, seed, on_status=status,
+                              sessions=getattr(args, "sessions", 1))
+            )
+        finally:
+            if status is not None:
+                status.done()
         print(_format_summary(summary))
         return int(summary.get("exit_code", exit_codes.OK))
     from .supervisor import StartupError, Supervisor  # imports numba: after the cache choice
@@ -211,25 +216,6 @@ def _format_summary(s: dict) -> str:
         f"  map plot: {s['map_png']}",
     ]
     return "\n".join(lines)
-
-
-class _StatusLine:
-    """A live one-line status on a terminal (carriage return, no scrolling)."""
-
-    def __init__(self, stream) -> None:
-        self.stream = stream
-        self.tty = stream.isatty()
-
-    def __call__(self, text: str) -> None:
-        if self.tty:
-            self.stream.write("\r\033[K" + text)
-        else:
-            self.stream.write(text + "\n")
-        self.stream.flush()
-
-    def done(self) -> None:
-        if self.tty:
-            self.stream.write("\n")
 
 
 def cmd_config(args: argparse.Namespace) -> int:

@@ -29,7 +29,8 @@ LOOP_STALL_S = 2.0
 
 class HealthMonitor(Component):
     """See the module docstring. ``counters`` adds counters of parts that are not components
-    (the publisher); ``on_status`` gets the mode line (the CLI's status line, tests)."""
+    (the publisher); ``on_status`` gets the mode line (the CLI's status line, tests), after its
+    ``take_counters(now, counters)`` if it has one."""
 
     def __init__(
         self,
@@ -106,8 +107,13 @@ class HealthMonitor(Component):
         self.evaluate(now)
         text = self.mode_line(now)
         self.notifier.status(text)
-        self._status.publish(StatusReport(now, self.degraded, text, self.counters()))
+        counters = self.counters()
+        self._status.publish(StatusReport(now, self.degraded, text, counters))
         if self.on_status is not None:
+            # a status line that shows the output rate takes the counters first (the CLI's)
+            take_counters = getattr(self.on_status, "take_counters", None)
+            if take_counters is not None:
+                take_counters(now, counters)
             self.on_status(text)
 
     async def _run(self) -> None:

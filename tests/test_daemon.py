@@ -7,8 +7,11 @@ pymavlink autopilot on UDP, Zenoh on loopback); the command line runs as a real 
 from __future__ import annotations
 
 import asyncio
+import io
 import json
+import logging
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -21,6 +24,7 @@ from skynav import config
 from skynav.hil.rig import SimRig
 from skynav.hil.rover_sim import SimConfig
 from skynav.hil.simulate import run_simulated, simulated_config
+from skynav.status_line import StatusLine, format_elapsed
 from skynav.supervisor import Supervisor
 
 REPO = Path(__file__).resolve().parents[1]
@@ -174,3 +178,125 @@ def test_simulated_run_heading_reaches_the_autopilot_accurately(tmp_path: Path) 
     assert summary["node_position_error_m_max"] < 3.0
     assert summary["exit_code"] == 0
     assert Path(summary["map_png"]).stat().st_size > 1000
+
+
+# ------------------------------------------------------------------------------- status line
+
+
+class _Stream(io.StringIO):
+    """A captured stderr that says whether it is a terminal."""
+
+    def __init__(self, tty: bool) -> None:
+        super().__init__()
+        self.tty = tty
+
+    def isatty(self) -> bool:
+        return self.tty
+
+
+def _as_a_terminal_shows(raw: str) -> list[str]:
+    """The lines a terminal shows for ``raw``: carriage return to column 0, ESC [ K erases to the
+    end of the line (ECMA-48 EL 0), newline, printable characters overwrite."""
+    lines, col, i = [""], 0, 0
+    while i < len(raw):
+        if raw.startswith("\033[K", i):
+            lines[-1] = lines[-1][:col]
+            i += 3
+            continue
+        ch = raw[i]
+        if ch == "\r":
+            col = 0
+        elif ch == "\n":
+            lines.append("")
+            col = 0
+        else:
+            line = lines[-1].ljust(col)
+            lines[-1] = line[:col] + ch + line[col + 1:]
+            col += 1
+        i += 1
+    return lines
+
+
+def _status_and_logger(tty: bool, name: str):
+    stream = _Stream(tty)
+    handler = logging.StreamHandler(stream)
+    handler.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
+    logger = logging.getLogger(name)
+    logger.handlers[:] = [handler]
+    logger.propagate = False
+    logger.setLevel(logging.INFO)
+    clock = iter([100.0, 101.0, 102.0, 103.0, 104.0]).__next__
+    return stream, handler, logger, StatusLine(stream, clock=clock)
+
+
+def test_on_a_terminal_a_log_record_erases_the_status_line_and_it_comes_back_after() -> None:
+    stream, handler, logger, status = _status_and_logger(True, "skynav.test.tty")
+    status.attach(logger)
+    status("mode A")
+    logger.info("first")
+    status("mode B")
+    logger.warning("second")
+    status.done()
+    assert _as_a_terminal_shows(stream.getvalue()) == [
+        "INFO skynav.test.tty: first",
+        "WARNING skynav.test.tty: second",
+        "0:00:02 | mode B | out -",
+        "",
+    ]
+    assert logger.handlers == [handler]  # done() gives logging its own handler back
+    # the control: without attach, the log line is written after the status on the same line
+    stream, _, logger, status = _status_and_logger(True, "skynav.test.tty2")
+    status("mode A")
+    logger.info("first")
+    assert _as_a_terminal_shows(stream.getvalue())[0] == (
+        "0:00:01 | mode A | out -INFO skynav.test.tty2: first")
+
+
+def test_into_a_pipe_the_status_is_whole_lines_between_whole_log_lines() -> None:
+    stream, _, logger, status = _status_and_logger(False, "skynav.test.pipe")
+    status.attach(logger)
+    status("mode A")
+    logger.info("first")
+    status("mode B")
+    status.done()
+    raw = stream.getvalue()
+    assert "\r" not in raw and "\033" not in raw
+    assert raw.splitlines() == ["0:00:01 | mode A | out -", "INFO skynav.test.pipe: first",
+                                "0:00:02 | mode B | out -"]
+
+
+def test_the_status_line_shows_elapsed_time_and_the_rate_sent() -> None:
+    assert [format_elapsed(s) for s in (0.0, 59.9, 3600.0, 36061.0)] == [
+        "0:00:00", "0:00:59", "1:00:00", "10:01:01"]
+    now = [1000.0]
+    status = StatusLine(_Stream(False), clock=lambda: now[0])
+    status.take_counters(1001.0, {"mavlink_sent_ODOMETRY": 40, "publisher_ticks": 55})
+    now[0] = 1001.0
+    assert status.line("m") == "0:00:01 | m | out -"  # one report: no interval yet
+    # 100 ODOMETRY in the 2 s between two reports; the publisher's ticks are not what was sent
+    status.take_counters(1003.0, {"mavlink_sent_ODOMETRY": 140, "publisher_ticks": 155})
+    now[0] = 1000.0 + 3725.0
+    assert status.line("m") == "1:02:05 | m | out 50.0/s (to autopilot)"
+    # no MAVLink output: the estimates the publisher handed out
+    status = StatusLine(_Stream(False), clock=lambda: 0.0)
+    status.take_counters(10.0, {"publisher_ticks": 0})
+    status.take_counters(10.5, {"publisher_ticks": 12})
+    assert status.line("m").endswith("| out 24.0/s (estimates)")
+
+
+def test_the_simulated_run_status_line_into_a_pipe(tmp_path: Path) -> None:
+    """``--status-line`` into a pipe: whole lines, each with the elapsed time and, from the
+    second report on, the rate of ODOMETRY the MAVLink output sent (50 Hz nominal)."""
+    res = subprocess.run(
+        [sys.executable, "-m", "skynav.cli", "run", "--simulate", "--duration", "4",
+         "--status-line", "--out", str(tmp_path / "sim")],
+        capture_output=True, text=True, timeout=300, stdin=subprocess.DEVNULL)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "\r" not in res.stderr and "\033" not in res.stderr
+    line = re.compile(r"^(\d+):(\d\d):(\d\d) \| .* \| out (-|(\d+\.\d)/s \(to autopilot\))$")
+    found = [m for s in res.stderr.splitlines() if (m := line.match(s))]
+    print([m[0] for m in found])
+    assert len(found) >= 3, res.stderr[-2000:]
+    rates = [float(m[5]) for m in found if m[5]]
+    # nothing is sent before the heading is valid (0.0/s at the start), then about 50 per second
+    assert rates and all(0.0 <= r <= 60.0 for r in rates) and rates[-1] > 0.0, rates
