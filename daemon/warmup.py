@@ -7,7 +7,8 @@ its links are open (a compile on the event loop stalls every driver: samples are
 which looks like a clock step), so it compiles before it opens any device:
 
 * :func:`ensure_compiled` fills the cache when it is cold, in parallel worker processes (one per
-  core, up to 2: the parts below are independent), and leaves a marker in the cache directory;
+  core, up to 2: the parts below are independent), logs each part as a worker reports it finished
+  (which part, how long, how many of all), and leaves a marker in the cache directory;
 * :func:`exercise` then runs every kernel once in the daemon's own process, with the argument types
   of the real run, so that nothing is left to load or compile after READY;
 * :func:`watch_late_compiles` logs any compilation that still happens afterwards (a missing
