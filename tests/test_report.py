@@ -13,11 +13,17 @@ from skynav.map_store import MapStore
 from skynav.replay.report import (
     IMAGE_ROWS,
     evaluate,
+    example_recognitions,
     format_value,
     is_skylight_run,
     load_run,
     main,
     metrics_table,
+    plot_error_vs_distance,
+    plot_matched_pairs,
+    plot_pr,
+    plot_relocalizations,
+    plot_trajectory,
     read_frames_log,
 )
 
@@ -149,3 +155,108 @@ def test_the_skylight_report_has_sigma_coverage_and_the_sun_bands_of_both_halves
     band_rows = [ln for ln in text.splitlines() if ln.startswith("| 60..75 |")]
     assert len(band_rows) == 3  # overall, half A, half B
     assert all("0.333 / 0.667 / 1.000" in ln for ln in band_rows)
+
+
+# ---------------------------------------------------------------------- the SLAM engineer's plots
+
+LOG_COLUMNS = ("session", "index", "t_s", "gt_north_m", "gt_east_m", "est_north_m", "est_east_m",
+               "localized", "node_id", "node_event", "place_frame", "recognised", "place_cross",
+               "place_correct")
+
+
+def _two_session_log(folder: Path) -> None:
+    """frames.csv of a map drive ("summer", frames 0..50) and a second drive ("winter") that
+    starts lost, relocalizes at its third frame, closes a loop, and recognises summer places:
+    all right but the one at winter frame 40 (its summer frame is 30 m away)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    with (folder / "frames.csv").open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(LOG_COLUMNS)
+        for k in range(6):
+            w.writerow(["summer", 10 * k, k, 10.0 * k, 0.0, 10.0 * k, 1.0, 1, k, "created", -1,
+                        0, 0, 0])
+        events = ["stayed", "stayed", "relocalized", "revisited", "closed_loop", "revisited"]
+        for k in range(6):
+            place = 30 if k == 4 else 10 * k
+            w.writerow(["winter", 10 * k, 100 + k, 10.0 * k, 0.0, 10.0 * k + 5, 2.0,
+                        int(k >= 2), k if k >= 2 else -1, events[k], place if k >= 2 else -1,
+                        int(k >= 2), int(k >= 2), int(k >= 2 and k != 4)])
+
+
+def _dataset(folder: Path) -> None:
+    """The sessions' images: SESSION/frames.csv (frame, image) and small grey PNGs."""
+    import matplotlib.pyplot as plt
+
+    rng = np.random.default_rng(0)
+    for session in ("summer", "winter"):
+        (folder / session).mkdir(parents=True)
+        with (folder / session / "frames.csv").open("w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(["frame", "image"])
+            for k in range(6):
+                name = f"images-{10 * k:05d}.png"
+                plt.imsave(folder / session / name, rng.random((8, 16)), cmap="gray")
+                w.writerow([10 * k, name])
+
+
+@pytest.mark.parametrize("plot", [plot_trajectory, plot_error_vs_distance, plot_relocalizations])
+def test_each_log_plot_writes_a_png_and_refuses_an_empty_log(tmp_path: Path, plot) -> None:
+    _two_session_log(tmp_path / "run")
+    log = read_frames_log(tmp_path / "run")
+    assert plot(log, "run", tmp_path / "a.png") is True
+    assert (tmp_path / "a.png").read_bytes()[:8] == PNG_MAGIC
+    for empty in (None, {}, {"session": np.asarray(["s"])}):
+        assert plot(empty, "run", tmp_path / "b.png") is False
+    assert not (tmp_path / "b.png").exists()
+
+
+def test_example_recognitions_spread_over_the_second_drive_and_never_hide_a_wrong_one(
+    tmp_path: Path,
+) -> None:
+    _two_session_log(tmp_path / "run")
+    log = read_frames_log(tmp_path / "run")
+    assert log is not None
+    # recognitions: winter rows 8..11 (rows 6, 7 are lost; summer rows never count)
+    assert example_recognitions(log, 4) == [8, 9, 10, 11]
+    assert example_recognitions(log, 2) == [8, 10]  # spread: the first and the wrong one
+    assert example_recognitions(log, 1) == [10]  # the wrong one replaces the only pick
+    assert example_recognitions(log, 0) == []
+    none = dict(log, recognised=np.zeros_like(log["recognised"]))
+    assert example_recognitions(none, 4) == []
+
+
+def test_matched_pairs_need_the_dataset_images(tmp_path: Path) -> None:
+    _two_session_log(tmp_path / "run")
+    log = read_frames_log(tmp_path / "run")
+    _dataset(tmp_path / "ds")
+    assert plot_matched_pairs(log, tmp_path / "ds", "run", tmp_path / "p.png") is True
+    assert (tmp_path / "p.png").read_bytes()[:8] == PNG_MAGIC
+    (tmp_path / "nothing").mkdir()
+    assert plot_matched_pairs(log, tmp_path / "nothing", "run", tmp_path / "q.png") is False
+    assert plot_matched_pairs(None, tmp_path / "ds", "run", tmp_path / "q.png") is False
+    assert not (tmp_path / "q.png").exists()
+
+
+def test_the_pr_plot_takes_seqslam_curves_and_refuses_runs_without_a_curve(tmp_path: Path) -> None:
+    seq = {"ds10": {"r1": 0.5, "pr_precision": [1.0, 1.0, 0.75], "pr_recall": [0.25, 0.5, 0.75]}}
+    run = {"pr_cross_precision": [1.0, None, 0.5], "pr_cross_recall": [0.0, 0.25, 0.5],
+           "seqslam": seq}
+    assert plot_pr([("a", run)], tmp_path / "pr.png") is True
+    assert (tmp_path / "pr.png").read_bytes()[:8] == PNG_MAGIC
+    # a run with only the reference's curve (or nothing) has no navigator curve to plot
+    assert plot_pr([("b", {"seqslam": seq})], tmp_path / "none.png") is False
+    assert plot_pr([], tmp_path / "none.png") is False
+    assert not (tmp_path / "none.png").exists()
+
+
+def test_evaluate_with_the_dataset_adds_the_new_plots(tmp_path: Path) -> None:
+    _two_session_log(tmp_path / "run")
+    (tmp_path / "run" / "metrics.json").write_text(json.dumps({"vt_cross_r1": 1.0}))
+    _dataset(tmp_path / "ds")
+    text = evaluate([tmp_path / "run"], tmp_path / "rep", dataset=tmp_path / "ds").read_text()
+    for png in ("trajectory_run.png", "error_distance_run.png", "relocalizations_run.png",
+                "pairs_run.png"):
+        assert (tmp_path / "rep" / png).read_bytes()[:8] == PNG_MAGIC, png
+        assert f"]({png})" in text
+    text = evaluate([tmp_path / "run"], tmp_path / "rep2").read_text()
+    assert "pairs_run.png" not in text  # no dataset, no image pairs

@@ -787,7 +787,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     for k in SUMMARY_KEYS:
         print(f"{k}: {m.get(k)}")
     for name, figs in (m.get("seqslam") or {}).items():
-        print(f"seqslam {name}: " + ", ".join(f"{k} {v:.3f}" for k, v in figs.items()))
+        print(f"seqslam {name}: " + ", ".join(f"{k} {v:.3f}" for k, v in figs.items()
+                                              if not isinstance(v, list)))  # not the PR curve
     return 0
 
 

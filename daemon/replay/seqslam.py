@@ -27,9 +27,11 @@ from collections.abc import Sequence
 import numpy as np
 
 from ..core.descriptors import block_patch_normalize, downsample
-from .metrics import recall_at_precision
+from .metrics import recall_at_precision, score_pr_curve
 
 VELOCITIES = (0.8, 0.9, 1.0, 1.1, 1.2)
+#: At most this many points of each variant's precision-recall curve go into metrics.json.
+PR_CURVE_POINTS = 400
 
 
 def descriptors(images: Sequence[np.ndarray | None], width: int = 64, height: int = 32,
@@ -101,6 +103,16 @@ def heading_gate(dd: np.ndarray, db_heading: np.ndarray, q_heading: np.ndarray,
     return np.where(bad, np.nanmax(dd), dd)
 
 
+def thin_curve(prec: np.ndarray, rec: np.ndarray, n: int = PR_CURVE_POINTS
+               ) -> tuple[list[float], list[float]]:
+    """At most ``n`` evenly spaced points of a PR curve, the first and last kept (the same
+    thinning as the navigator's curve in image_replay, which imports this module)."""
+    if prec.size > n:
+        keep = np.unique(np.linspace(0, prec.size - 1, n).round().astype(int))
+        prec, rec = prec[keep], rec[keep]
+    return prec.tolist(), rec.tolist()
+
+
 def run_reference(db_images: Sequence[np.ndarray | None], q_images: Sequence[np.ndarray | None],
                   db_heading: np.ndarray, q_heading: np.ndarray, correct_fn,
                   evaluated: np.ndarray, lengths: Sequence[int] = (10, 20),
@@ -109,7 +121,8 @@ def run_reference(db_images: Sequence[np.ndarray | None], q_images: Sequence[np.
 
     Returns {"ds10": {...}, "ds10_gate60": {...}, ...} with r1 (top-1 correct over the evaluated
     queries) and recall_at_p100 / _p99 / _p95 (a sweep of the margin score; recall over all
-    evaluated queries).
+    evaluated queries), and pr_precision / pr_recall: that sweep's curve, from the most certain
+    match down, thinned to at most ``PR_CURVE_POINTS`` points (for the report's plot).
     """
     d = difference_matrix(descriptors(db_images), descriptors(q_images))
     dd = contrast_enhance(d)
@@ -127,4 +140,6 @@ def run_reference(db_images: Sequence[np.ndarray | None], q_images: Sequence[np.
                 "recall_at_p99": recall_at_precision(sc, corr, ev.size, 0.99, False),
                 "recall_at_p95": recall_at_precision(sc, corr, ev.size, 0.95, False),
             }
+            _, prec, rec = score_pr_curve(sc, corr, ev.size, higher_is_better=False)
+            out[name]["pr_precision"], out[name]["pr_recall"] = thin_curve(prec, rec)
     return out
