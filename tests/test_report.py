@@ -260,3 +260,15 @@ def test_evaluate_with_the_dataset_adds_the_new_plots(tmp_path: Path) -> None:
         assert f"]({png})" in text
     text = evaluate([tmp_path / "run"], tmp_path / "rep2").read_text()
     assert "pairs_run.png" not in text  # no dataset, no image pairs
+
+
+def test_the_e1_per_session_grid_writes_a_png_and_refuses_no_rows(tmp_path: Path) -> None:
+    from skynav.replay.skylight_eval import plot_sessions
+
+    rows = [{"session": s, "recording": rec, "t_s": 0.1 * k, "valid": s == "day",
+             "open_sky": True, "error_deg": 1.0 + 0.01 * k}
+            for s in ("day", "night") for rec in (1, 2) for k in range(20)]
+    assert plot_sessions(rows, tmp_path / "grid.png") is True  # one session with no valid one
+    assert (tmp_path / "grid.png").read_bytes()[:8] == PNG_MAGIC
+    assert plot_sessions([], tmp_path / "none.png") is False
+    assert not (tmp_path / "none.png").exists()

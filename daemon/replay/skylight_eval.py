@@ -490,7 +490,66 @@ def _plots(rows: list[dict[str, object]], out_dir: Path) -> list[str]:
     fig.savefig(out_dir / "error_vs_sigma.png")
     plt.close(fig)
     names.append("error_vs_sigma.png")
+    if plot_sessions(rows, out_dir / "error_by_session.png"):
+        names.append("error_by_session.png")
     return names
+
+
+def plot_sessions(rows: list[dict[str, object]], path: Path, columns: int = 6,
+                  stride: int = 4) -> bool:
+    """A small grid, one panel a session: |heading error| (deg, session reference) of the valid
+    samples against the recorded time (s) with the session's recordings (40-s turns) put back
+    to back, a grey line between two, open sky and canopy in their colours, the session's valid
+    fraction in its title. Every ``stride``-th valid sample
+    is drawn (a recording's 10 Hz samples overlap at this size; the PNG stays small). False
+    when no row is given."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sessions = list(dict.fromkeys(str(r["session"]) for r in rows))
+    if not sessions:
+        return False
+    n_rows = math.ceil(len(sessions) / columns)
+    cols = min(columns, len(sessions))
+    fig, axes = plt.subplots(n_rows, cols, figsize=(2.2 * cols + 0.4, 1.7 * n_rows + 0.6),
+                             sharey=True, squeeze=False)
+    for ax in axes.flat[len(sessions):]:
+        ax.set_visible(False)
+    for ax, name in zip(axes.flat, sessions, strict=False):
+        mine = [r for r in rows if str(r["session"]) == name]
+        recs = list(dict.fromkeys(int(r["recording"]) for r in mine))
+        length = {k: max(float(r["t_s"]) for r in mine if int(r["recording"]) == k) for k in recs}
+        start = dict(zip(recs, np.r_[0.0, np.cumsum([length[k] for k in recs])], strict=False))
+        for k in recs[1:]:
+            ax.axvline(start[k], color="0.8", lw=0.4)
+        for open_sky, colour in ((True, "tab:blue"), (False, "tab:green")):
+            sel = [r for r in mine if r["valid"] and r["open_sky"] == open_sky][::stride]
+            t = np.array([start[int(r["recording"])] + float(r["t_s"]) for r in sel])
+            e = np.array([float(r["error_deg"]) for r in sel])
+            ax.scatter(t, e, s=0.5, alpha=0.4, color=colour, linewidths=0)
+        if not any(r["valid"] for r in mine):
+            ax.text(0.5, 0.5, "no valid sample", transform=ax.transAxes, ha="center",
+                    fontsize=7)
+        ax.axhline(FALSE_VALID_DEG, color="tab:red", lw=0.6, ls="--")
+        ax.set_yscale("symlog", linthresh=1.0)
+        ax.set_ylim(0.0, 180.0)
+        valid = np.mean([bool(r["valid"]) for r in mine])
+        ax.set_title(f"{name.replace('__', ' ')} (valid {valid:.0%})", fontsize=6)
+        ax.tick_params(labelsize=6)
+        ax.grid(alpha=0.3)
+    for ax in axes[:, 0]:
+        ax.set_ylabel("|error| [deg]", fontsize=7)
+    for i, ax in enumerate(axes.flat[:len(sessions)]):
+        if i + cols >= len(sessions):  # the lowest panel of its column
+            ax.set_xlabel("recorded time [s]", fontsize=7)
+    fig.suptitle("heading error per session (valid samples; blue: open sky, green: canopy; "
+                 "dashed: false-valid limit)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return True
 
 
 def run_skylight(
