@@ -5,7 +5,7 @@
     skynav replay DATASET --out DIR [--mode absolute|baseline] [--config FILE] [--seed N]
         [--template KIND] [--vary-speed SEED] [--no-seqslam] [--mcap] [--case CASE]
         [--odometer rover|ideal] [--compass e1|gaussian]
-    skynav eval DIR [DIR ...] [--out DIR]
+    skynav eval DIR [DIR ...] [--out DIR] [--dataset DATASET]
     skynav config check FILE | skynav config show [--config FILE]
 
 Logging goes to stderr, one line per event, in a form journald reads (no timestamps of our own: the
@@ -301,7 +301,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     out = Path(args.out)
     existed = out.exists()
     try:
-        report = evaluate([Path(d) for d in args.dirs], out)
+        report = evaluate([Path(d) for d in args.dirs], out,
+                          Path(args.dataset) if getattr(args, "dataset", None) else None)
     except (OSError, ValueError, KeyError) as exc:  # a folder that is not a replay's output
         log.error("eval: %s", exc)
         _drop_if_empty(out, existed)
@@ -394,6 +395,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("dirs", nargs="+", help="replay output folders (skynav replay --out)")
     e.add_argument("--out", default="skynav-eval",
                    help="folder for the tables and plots (default skynav-eval)")
+    e.add_argument("--dataset", default=None,
+                   help="the replayed dataset's folder: adds examples of recognised image pairs")
     e.set_defaults(func=cmd_eval)
 
     from .unit_dropin import add_subcommand as add_unit_dropin
