@@ -273,3 +273,22 @@ def test_nordland_slice(tmp_path: Path, mode: str) -> None:
         assert len(winter) > 100
         assert 0.7 < float(np.median(resid)) < 1.4  # E1: 1.04 deg
         assert float(np.percentile(resid, 99)) < 10.0  # E1: 5.9 deg
+
+
+def test_kidnapped_restarts_relocalize_truly_and_write_their_summary(tmp_path: Path) -> None:
+    """Three restarts at seeded points of the second drive, each relocalizing within about one
+    sequence at the right place, none falsely (skynav.replay.kidnap on the synthetic route)."""
+    from skynav.replay.kidnap import run_kidnapped
+
+    data = tmp_path / "ds"
+    _two_session_dataset(data)
+    s = run_kidnapped(data, tmp_path / "kid", restarts=3, seed=0, params=SYNTH,
+                      after_km=5 * STEP_M / 1000.0, min_left_km=20 * STEP_M / 1000.0)
+    assert s["restarts"] == 3 and s["relocalized"] == 3
+    assert all(r["first_relocalization_true"] for r in s["runs"])
+    assert s["false_relocalizations"] == 0 and s["false_loops"] == 0
+    assert s["relocalized_after_km_max"] <= 12 * STEP_M / 1000.0
+    assert len({r["start_frame"] for r in s["runs"]}) == 3
+    assert s["sensors"] == "recorded"
+    saved = json.loads((tmp_path / "kid" / "kidnap.json").read_text())
+    assert saved["restarts"] == 3

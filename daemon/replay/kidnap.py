@@ -3,8 +3,9 @@
     python -m skynav.replay.kidnap DATASET --out DIR [--restarts 20] [--seed 0]
 
 The first session (Nordland: summer) builds the map once, with the rover-like sensors of
-:mod:`skynav.replay.sensor_models`. Then, ``restarts`` times, a fresh navigator loads that map (as
-the daemon does after a restart) and the second session (winter) is driven from a seeded random
+:mod:`skynav.replay.sensor_models` (a generic dataset's recorded sensors as they are). Then,
+``restarts`` times, a fresh navigator loads that map (as the daemon does after a restart) and
+the second session (winter) is driven from a seeded random
 frame on, the rover not told where it is, until it has relocalized and driven ``after_km`` more
 (or the drive ends). Reported per restart: the distance driven before the first relocalization
 (km, along the track), whether it was true (the node within the correctness radius), and every
@@ -69,13 +70,15 @@ def run_kidnapped(dataset: str | Path, out_dir: str | Path | None = None,
     if restarts < 1:
         raise ValueError(f"restarts must be >= 1, got {restarts}")
     root = Path(dataset)
-    sensors = sensors or SensorModels()
+    sensors = sensors or SensorModels()  # (Nordland only: a generic dataset's are recorded)
     kind, stream = iter_dataset(root, seed, SkipCounter(True), None, heading_sigma_deg=0.0)
     sessions = _sessions(list(stream))
     if len(sessions) < 2:
         raise DatasetError(root, "kidnapped restarts need a map drive and a second drive")
-    map_drive = apply_models(sessions[0], sensors, seed * 1000)
-    query = apply_models(sessions[1], sensors, seed * 1000 + 1)
+    map_drive, query = sessions[0], sessions[1]
+    if kind == "nordland":  # emulated from GPS: a rover's sensors; a recording's are its own
+        map_drive = apply_models(map_drive, sensors, seed * 1000)
+        query = apply_models(query, sensors, seed * 1000 + 1)
     if params is None:
         params = nordland_params("absolute") if kind == "nordland" else NavParams()
 
@@ -139,7 +142,7 @@ def run_kidnapped(dataset: str | Path, out_dir: str | Path | None = None,
         "relocalized_after_km_max": float(dist.max()) if dist.size else math.nan,
         "false_relocalizations": int(sum(r["false_relocalizations"] for r in results)),
         "false_loops": int(sum(r["false_loops"] for r in results)),
-        "sensors": sensors.describe(),
+        "sensors": sensors.describe() if kind == "nordland" else "recorded",
         "seed": seed,
         "runs": results,
     }
