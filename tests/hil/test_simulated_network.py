@@ -107,7 +107,8 @@ def test_three_sessions_build_one_map_and_relocalize_without_false_loops(three_s
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="the goal of the map-as-a-graph work: the current core "
-                   "adds 0.6-0.9 of the first session's nodes per km in another light")
+@pytest.mark.xfail(strict=True, reason="not met yet: in another light the later sessions add "
+                   "0.6-1.2 of the first session's nodes per km (the views of the evening town "
+                   "match the morning's too weakly); strict, so it says when it is met")
 def test_later_sessions_add_at_most_a_fifth_of_the_first_sessions_nodes(three_sessions) -> None:
     assert all(x["nodes_per_km_vs_first"] <= 0.2 for x in three_sessions["sessions"][1:])
