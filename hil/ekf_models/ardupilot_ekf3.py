@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from .common import YawOutcome, YawRecord, YawState, innovation
+from .common import YawModelViews, YawOutcome, YawRecord, YawState, innovation
 
 # AP_NavEKF3.h: extNavIntervalMin_ms, the minimum interval writeExtNavData accepts (ms)
 EXT_NAV_INTERVAL_MIN_MS = 20
@@ -28,7 +28,7 @@ ANGLE_ERROR_MAX_RAD = 1.5
 
 
 @dataclass
-class Ekf3YawModel:
+class Ekf3YawModel(YawModelViews):
     """EKF3 with VisualOdom type 1 (MAVLink) as its yaw source.
 
     yaw_m_nse : VISO_YAW_M_NSE (rad).
@@ -150,23 +150,3 @@ class Ekf3YawModel:
         self.record.history.append((t, self.state.yaw, obs_var, True))
         return outcome
 
-    # ------------------------------------------------------------------ compatibility
-    @property
-    def yaw(self) -> float:
-        return self.state.yaw
-
-    @property
-    def history(self) -> list[tuple[float, float, float, bool]]:
-        return self.record.history
-
-    @property
-    def resets(self) -> int:
-        return self.record.resets
-
-    @property
-    def rejected(self) -> int:
-        return self.record.rejected
-
-    @property
-    def accepted(self) -> int:
-        return self.record.accepted

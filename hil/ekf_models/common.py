@@ -76,6 +76,34 @@ class YawRecord:
     outcomes: list[tuple[float, YawOutcome]] = field(default_factory=list)
 
 
+class YawModelViews:
+    """The read-only views the fake autopilot and the tests use, for a model that holds a
+    ``state`` (:class:`YawState`) and a ``record`` (:class:`YawRecord`)."""
+
+    state: YawState
+    record: YawRecord
+
+    @property
+    def yaw(self) -> float:
+        return self.state.yaw
+
+    @property
+    def history(self) -> list[tuple[float, float, float, bool]]:
+        return self.record.history
+
+    @property
+    def resets(self) -> int:
+        return self.record.resets
+
+    @property
+    def rejected(self) -> int:
+        return self.record.rejected
+
+    @property
+    def accepted(self) -> int:
+        return self.record.accepted
+
+
 def innovation(predicted: float, observed: float) -> float:
     """predicted - observed, wrapped to [-pi, pi] (rad)."""
     return math.remainder(predicted - observed, TAU)

@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from .common import YawOutcome, YawRecord, YawState, innovation
+from .common import YawModelViews, YawOutcome, YawRecord, YawState, innovation
 
 # ekf.h: EV_MAX_INTERVAL, the longest gap between two samples that still counts as a stream (us)
 EV_MAX_INTERVAL_US = 200_000
@@ -27,7 +27,7 @@ RESETS_PER_START = 5
 
 
 @dataclass
-class Ekf2YawModel:
+class Ekf2YawModel(YawModelViews):
     """EKF2's vision-yaw control (``EKF2_EV_CTRL`` bit 3 set, ``EKF2_EV_NOISE_MD = 0``, an NED
     frame, tilt aligned).
 
@@ -191,23 +191,3 @@ class Ekf2YawModel:
             self.ev_yaw = False
             self.record.stops += 1
 
-    # ------------------------------------------------------------------ compatibility
-    @property
-    def yaw(self) -> float:
-        return self.state.yaw
-
-    @property
-    def history(self) -> list[tuple[float, float, float, bool]]:
-        return self.record.history
-
-    @property
-    def resets(self) -> int:
-        return self.record.resets
-
-    @property
-    def rejected(self) -> int:
-        return self.record.rejected
-
-    @property
-    def accepted(self) -> int:
-        return self.record.accepted
