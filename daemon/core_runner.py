@@ -128,6 +128,22 @@ class CoreRunner(Component):
         self.fatal = False
 
     # ------------------------------------------------------------------ lifecycle
+
+    def add_map_listener(
+        self, listener: Callable[[list[MapNode], list[MapEdge]], None]
+    ) -> None:
+        """One more consumer of the map snapshots (the Zenoh map queryable, ROS 2, the recorder,
+        the live view), called after those added before it."""
+        previous = self.map_snapshot
+        if previous is None:
+            self.map_snapshot = listener
+            return
+
+        def both(nodes: list[MapNode], edges: list[MapEdge]) -> None:
+            previous(nodes, edges)
+            listener(nodes, edges)
+
+        self.map_snapshot = both
     def open_map(self) -> None:
         """Open (or create) the map file and load it; raises StartupError with one clear line.
 

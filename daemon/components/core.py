@@ -1,7 +1,7 @@
 """The navigation core on camera frames (:mod:`skynav.core_runner`), with the map file.
 
 Shared with later builders: ``core`` (the :class:`CoreRunner`; an output that answers map queries
-sets its ``map_snapshot`` callback).
+adds its consumer of the map snapshots with ``add_map_listener``).
 """
 
 from __future__ import annotations

@@ -155,12 +155,5 @@ def build(ctx: BuildContext) -> list[Component]:
                             section["image_rate_hz"], ctx.cfg.vehicle.name)
     core: CoreRunner | None = ctx.shared.get("core")
     if core is not None:
-        previous = core.map_snapshot
-
-        def both(nodes: list[MapNode], edges: list[MapEdge]) -> None:
-            if previous is not None:
-                previous(nodes, edges)
-            recorder.publish_map(nodes, edges)
-
-        core.map_snapshot = both
+        core.add_map_listener(recorder.publish_map)
     return [recorder]

@@ -116,18 +116,6 @@ def check(cfg: Config, simulated: bool) -> None:
         settings_of(cfg)
 
 
-def _chain(first: Callable | None, second: Callable) -> Callable:
-    """Call both map-snapshot consumers (the Zenoh map queryable's and ours)."""
-    if first is None:
-        return second
-
-    def both(nodes: list[MapNode], edges: list[MapEdge]) -> None:
-        first(nodes, edges)
-        second(nodes, edges)
-
-    return both
-
-
 @register("ros2", order=42, check=check)
 def build(ctx: BuildContext) -> list[Component]:
     if not ctx.cfg["ros2"]["enabled"]:
@@ -139,5 +127,5 @@ def build(ctx: BuildContext) -> list[Component]:
     component = Ros2Component(ctx.bus, output, zenoh_output)
     core: CoreRunner | None = ctx.shared.get("core")
     if core is not None:
-        core.map_snapshot = _chain(core.map_snapshot, component.publish_map)
+        core.add_map_listener(component.publish_map)
     return [component]

@@ -115,12 +115,5 @@ def build(ctx: BuildContext) -> list[Component]:
     component = ViewComponent(ctx.bus, view)
     core: CoreRunner | None = ctx.shared.get("core")
     if core is not None:
-        previous = core.map_snapshot
-
-        def both(nodes: list[MapNode], edges: list[MapEdge]) -> None:
-            if previous is not None:
-                previous(nodes, edges)
-            component.publish_map(nodes, edges)
-
-        core.map_snapshot = both
+        core.add_map_listener(component.publish_map)
     return [component]

@@ -169,7 +169,7 @@ def build(ctx: BuildContext) -> list[Component]:
     snapshot = MapSnapshot()
     core: CoreRunner | None = ctx.shared.get("core")
     if core is not None:
-        core.map_snapshot = snapshot.update
+        core.add_map_listener(snapshot.update)
     time_source = ctx.shared["time"]
     # the daemon's own UTC (null in the payloads while it is not trusted)
     output = make_output(ctx.cfg, map_provider=snapshot,
